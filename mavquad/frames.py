@@ -1,0 +1,87 @@
+"""Frames and attitude: world NED, body FRD, ZYX Euler angles (MAVLink's conventions).
+
+The only place that builds rotation matrices, Euler-rate matrices and quaternions, and the one
+named boundary where the paper's z-up coordinates become NED (`paper_to_ned`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def rotation_body_to_ned(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """R = Rz(yaw) Ry(pitch) Rx(roll): maps body FRD vectors to world NED (the paper's eq. 6)."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    return np.array(
+        [
+            [cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy],
+            [cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy],
+            [-sp, sr * cp, cr * cp],
+        ]
+    )
+
+
+def euler_rate_matrix(roll: float, pitch: float) -> np.ndarray:
+    """W with d(roll, pitch, yaw)/dt = W · (p, q, r); singular at pitch = ±90°."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, tp = math.cos(pitch), math.tan(pitch)
+    return np.array([[1.0, sr * tp, cr * tp], [0.0, cr, -sr], [0.0, sr / cp, cr / cp]])
+
+
+def euler_from_rotation(rotation: np.ndarray) -> tuple[float, float, float]:
+    """ZYX Euler angles (roll, pitch, yaw) of a body-to-NED rotation matrix."""
+    pitch = -math.asin(max(-1.0, min(1.0, float(rotation[2, 0]))))
+    roll = math.atan2(float(rotation[2, 1]), float(rotation[2, 2]))
+    yaw = math.atan2(float(rotation[1, 0]), float(rotation[0, 0]))
+    return roll, pitch, yaw
+
+
+def quaternion_from_euler(
+    roll: float, pitch: float, yaw: float
+) -> tuple[float, float, float, float]:
+    """(w, x, y, z) of the NED-to-body attitude, as MAVLink's ATTITUDE_QUATERNION and q fields."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+def euler_from_quaternion(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
+    """ZYX Euler angles of a (w, x, y, z) quaternion; normalizes it first."""
+    w, x, y, z = q
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+def tilt_rad(roll: float, pitch: float) -> float:
+    """Angle between body z and world z."""
+    return math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch))))
+
+
+def wrap_angle(angle: float) -> float:
+    """Wrap to (-π, π]."""
+    return math.pi - (math.pi - angle) % (2 * math.pi)
+
+
+def paper_to_ned(xyz_up) -> np.ndarray:
+    """The paper's (x, y, z-up) position in metres -> NED: z = 1 m of altitude is NED z = -1."""
+    x, y, z_up = xyz_up
+    return np.array([x, y, -z_up], dtype=float)
+
+
+def ned_to_paper(xyz_ned) -> np.ndarray:
+    """Inverse of paper_to_ned, for plots and tables in the paper's frame."""
+    return paper_to_ned(xyz_ned)

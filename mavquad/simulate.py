@@ -1,0 +1,73 @@
+"""The in-process closed loop: plant, sensors, estimator, controller and reference, one file.
+
+This is the one place `mavquad` composes `sitl` on purpose (for experiments without sockets).
+Each control tick: measure the plant, estimate, look up the reference preview, solve, command
+the rotors, and let the physics run for one control period at its own step.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from mavquad.reference import flat_reference
+from mavquad.vehicle import Vehicle
+from sitl.physics import Plant
+
+LOG_COLUMNS = ["t", "x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz", "p", "q", "r", "x_ref", "y_ref", "z_ref", "yaw_ref", "m1", "m2", "m3", "m4", "thrust_n", "tau_x", "tau_y", "tau_z", "force_x_hat", "force_y_hat", "force_z_hat", "solve_ms", "fallback", "saturated"]
+
+
+@dataclass
+class FlightResult:
+    """A flight's time series (see LOG_COLUMNS) and its wall-clock cost."""
+
+    log: dict[str, np.ndarray]
+    wall_s: float
+
+
+def fly(
+    vehicle: Vehicle,
+    plant: Plant,
+    controller,
+    estimator,
+    trajectory,
+    duration_s: float,
+    control_dt_s: float = 0.01,
+    sensors=None,
+) -> FlightResult:
+    """Fly `trajectory` for duration_s with `controller` against `plant`; returns the log.
+
+    """
+    ticks = int(round(duration_s / control_dt_s))
+    horizon = getattr(controller, "horizon", 0)
+    t_grid = np.arange(ticks + horizon + 1) * control_dt_s
+    reference = flat_reference(vehicle, trajectory, t_grid)
+    rows = np.zeros((ticks, len(LOG_COLUMNS)))
+    wrench_command = plant.wrench()
+    thrust_max = vehicle.motor_thrust_max_n
+    started = time.perf_counter()
+    for k in range(ticks):
+        truth = plant.state
+        measurement = truth if sensors is None else sensors.measure(truth)
+        x_hat, force_hat = estimator.update(measurement, wrench_command)
+        ref_state, ref_wrench, ref_rate = reference.window(k, horizon + 1, force_hat)
+        out = controller.command(x_hat, ref_state, ref_wrench, ref_rate)
+        plant.command_rotor_thrusts(out.rotor_thrusts_n)
+        wrench_command = out.wrench
+        rows[k] = (
+            k * control_dt_s,
+            *truth,
+            *ref_state[0, :3],
+            ref_state[0, 5],
+            *(out.rotor_thrusts_n / thrust_max),
+            *out.wrench,
+            *force_hat,
+            out.solve_ms,
+            out.fallback,
+            out.saturated,
+        )
+        plant.advance(control_dt_s)
+    wall_s = time.perf_counter() - started
+    return FlightResult({name: rows[:, i] for i, name in enumerate(LOG_COLUMNS)}, wall_s)

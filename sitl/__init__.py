@@ -1,0 +1,1 @@
+"""The plant side of mavquad: physics, wind, sensors and the MAVLink vehicle."""
