@@ -9,7 +9,7 @@ estimated external force), and the hover model's error dynamics
 
 correct what the feed-forward misses.  With the rotor lag in the model the state carries four
 more entries, the wrench the rotors deliver, and the command reference leads the delivered one
-by the motor time constant: u_ref = w_ref + τ_m dw_ref/dt.
+by the motor time constant (`model_reference`).
 """
 
 from __future__ import annotations
@@ -29,12 +29,12 @@ from mavquad.vehicle import Vehicle
 class Weights:
     """Diagonal cost weights on errors from the reference; position dominates, as in the paper."""
 
-    position: float = 60.0
-    attitude: float = 10.0
-    velocity: float = 6.0
+    position: float = 150.0
+    attitude: float = 40.0
+    velocity: float = 15.0
     rates: float = 0.5
     thrust: float = 0.05
-    torque: float = 80.0
+    torque: float = 20.0
     delivered_wrench: float = 0.0
 
     def q_matrix(self, nx: int) -> np.ndarray:
@@ -59,10 +59,16 @@ class ControlOutput:
 
 
 def model_reference(model: DiscreteModel, tau_m_s: float, ref_state, ref_wrench, ref_wrench_rate):
-    """(x_ref (L, nx), u_ref (L, 4)): the flat reference in the controller model's coordinates."""
+    """(x_ref (L, nx), u_ref (L, 4)): the flat reference in the controller model's coordinates.
+
+    A command is held for one period, so it leads by half a period to match the reference's
+    average over it, and by the motor time constant when the model knows the rotor lag.
+    """
+    lead_s = 0.5 * model.dt_s + (tau_m_s if model.motor_lag else 0.0)
+    u_ref = ref_wrench + lead_s * ref_wrench_rate
     if not model.motor_lag:
-        return ref_state, ref_wrench
-    return np.hstack([ref_state, ref_wrench]), ref_wrench + tau_m_s * ref_wrench_rate
+        return ref_state, u_ref
+    return np.hstack([ref_state, ref_wrench]), u_ref
 
 
 def state_error(x: np.ndarray, x_ref: np.ndarray) -> np.ndarray:

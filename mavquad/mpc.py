@@ -6,7 +6,7 @@ horizon (`mavquad.control`), so the cost is fixed and the reference preview ente
     min  Σ_k e_kᵀ Q e_k + δu_kᵀ R δu_k + e_Nᵀ P e_N               P: discrete Riccati solution
     s.t. e_0 = x̂ - x_ref,0,   e_{k+1} = A e_k + B δu_k
          f_min ≤ M⁻¹ (u_ref,k + δu_k) ≤ f_max                    every rotor within its limits
-         x_ref,k + e_k inside the tilt octagon and above the floor   for k = 1 … N
+         x_ref,k + e_k inside the tilt polygon and above the floor   for k = 1 … N
 
 With P from the Riccati equation the MPC equals the LQR wherever no constraint is active.
 A solve that fails or hits its iteration limit falls back to the saturated LQR for that tick.
@@ -33,8 +33,13 @@ from mavquad.linear import DiscreteModel
 from mavquad.mixer import Mixer
 from mavquad.vehicle import Vehicle
 
-# An octagon inscribed in the tilt circle: |roll|, |pitch| ≤ c t and |roll ± pitch| ≤ √2 c t
-_OCTAGON = math.cos(math.pi / 8)
+# The tilt limit as a 16-gon inscribed in the circle roll² + pitch² ≤ t² (which itself holds
+# the true tilt acos(cos roll cos pitch) below t): 8 two-sided rows n_i · (roll, pitch) ≤ c t.
+_TILT_SIDES = 16
+_TILT_NORMALS = np.array(
+    [(math.cos(a), math.sin(a)) for a in np.arange(_TILT_SIDES // 2) * 2 * math.pi / _TILT_SIDES]
+)
+_TILT_INSCRIBED = math.cos(math.pi / _TILT_SIDES)
 
 
 class MPCController:
@@ -72,7 +77,11 @@ class MPCController:
         a, b = self.model.a, self.model.b
         self._nxv = (n + 1) * nx
         cost = sparse.block_diag(
-            [sparse.kron(sparse.eye(n), self.q), self.lqr.riccati, sparse.kron(sparse.eye(n), self.r)],
+            [
+                sparse.kron(sparse.eye(n), self.q),
+                self.lqr.riccati,
+                sparse.kron(sparse.eye(n), self.r),
+            ],
             format="csc",
         )
         dynamics = sparse.hstack(
@@ -85,21 +94,18 @@ class MPCController:
         rotor = sparse.hstack(
             [sparse.csc_matrix((n * nu, self._nxv)), sparse.kron(sparse.eye(n), self.mixer.inverse)]
         )
-        tilt_rows = np.zeros((4, nx))
-        tilt_rows[0, 3] = tilt_rows[1, 4] = 1.0
-        tilt_rows[2, 3] = tilt_rows[2, 4] = 1.0
-        tilt_rows[3, 3], tilt_rows[3, 4] = 1.0, -1.0
+        tilt_rows = np.zeros((len(_TILT_NORMALS), nx))
+        tilt_rows[:, 3:5] = _TILT_NORMALS
         floor_row = np.zeros((1, nx))
         floor_row[0, 2] = 1.0
         later = sparse.hstack([sparse.csc_matrix((n, 1)), sparse.eye(n)])  # stages 1..N
         state_rows = sparse.vstack([tilt_rows, floor_row])
         states = sparse.hstack(
-            [sparse.kron(later, state_rows), sparse.csc_matrix((5 * n, n * nu))]
+            [sparse.kron(later, state_rows), sparse.csc_matrix((state_rows.shape[0] * n, n * nu))]
         )
         constraints = sparse.vstack([dynamics, rotor, states], format="csc")
         self._tilt_rows = tilt_rows[:, 3:5]
-        t = _OCTAGON * tilt_max_rad
-        self._tilt_bound = np.array([t, t, math.sqrt(2) * t, math.sqrt(2) * t])
+        self._tilt_bound = np.full(len(_TILT_NORMALS), _TILT_INSCRIBED * tilt_max_rad)
         self._lower = np.zeros(constraints.shape[0])
         self._upper = np.zeros(constraints.shape[0])
         self._rotor_rows = slice(self._nxv, self._nxv + n * nu)

@@ -11,12 +11,14 @@ Feeding these as references lets the controller anticipate instead of lagging be
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from mavquad.frames import wrap_angle
 from mavquad.mixer import Mixer
-from mavquad.trajectories import SmoothMove
+from mavquad.trajectories import SmoothMove, smoothstep7
 from mavquad.vehicle import GRAVITY_MPS2, Vehicle
 
 
@@ -43,9 +45,7 @@ class Reference:
         state, wrench = self.state[idx], self.wrench[idx]
         if force_ned is not None and np.any(force_ned):
             state, wrench = state.copy(), wrench.copy()
-            euler, thrust = attitude_and_thrust(
-                self.thrust_vector_n[idx] + force_ned, state[:, 5]
-            )
+            euler, thrust = attitude_and_thrust(self.thrust_vector_n[idx] + force_ned, state[:, 5])
             state[:, 3:5] = euler[:, :2]
             wrench[:, 0] = thrust
         return state, wrench, self.wrench_rate[idx]
@@ -71,37 +71,75 @@ def attitude_and_thrust(thrust_vector_n: np.ndarray, yaw: np.ndarray):
     return euler, thrust
 
 
-def flat_reference(vehicle: Vehicle, trajectory, t_s: np.ndarray) -> Reference:
-    """State and wrench references for `trajectory` on the uniform time grid t_s."""
+def coordinated_yaw(thrust_vector_n, jerk, yaw_cmd, yaw_rate_cmd, mass_kg, dt_s, return_s):
+    """Heading reference (yaw, yaw rate) that needs no body yaw rate from tilting.
+
+    Holding ZYX yaw exactly while rolling and pitching together takes body yaw rate r, and its
+    yaw torque can exceed what the rotors make (a plus frame has about a seventh of its roll
+    authority in yaw).  Here the heading turns as the tilt makes it (r = 0) and returns to the
+    commanded yaw with time constant return_s.  Integrated once along the grid.
+    """
+    yaw = np.empty(len(yaw_cmd))
+    yaw_rate = np.empty(len(yaw_cmd))
+    psi = float(yaw_cmd[0])
+    for k in range(len(yaw_cmd)):
+        euler, thrust = attitude_and_thrust(thrust_vector_n[k : k + 1], np.array([psi]))
+        roll, pitch = euler[0, 0], euler[0, 1]
+        b1 = (math.cos(pitch) * math.cos(psi), math.cos(pitch) * math.sin(psi), -math.sin(pitch))
+        q = -mass_kg * float(np.dot(jerk[k], b1)) / float(thrust[0])
+        rate = (
+            math.sin(roll) * q / math.cos(pitch)
+            + yaw_rate_cmd[k]
+            + wrap_angle(yaw_cmd[k] - psi) / return_s
+        )
+        yaw[k], yaw_rate[k] = psi, rate
+        psi += rate * dt_s
+    return yaw, yaw_rate
+
+
+def flat_reference(
+    vehicle: Vehicle, trajectory, t_s: np.ndarray, yaw_return_s: float | None = 2.0
+) -> Reference:
+    """State and wrench references for `trajectory` on the uniform time grid t_s.
+
+    yaw_return_s: None holds the commanded yaw exactly; a time constant lets the heading
+    follow `coordinated_yaw` instead.
+    """
     t_s = np.asarray(t_s, dtype=float)
     sample = trajectory.sample(t_s)
     m = vehicle.mass_kg
+    dt = float(t_s[1] - t_s[0]) if len(t_s) > 1 else 1.0
     thrust_vec = m * (np.array([0.0, 0.0, GRAVITY_MPS2]) - sample.acc)
-    euler, thrust = attitude_and_thrust(thrust_vec, sample.yaw)
+    yaw, yaw_rate = sample.yaw, sample.yaw_rate
+    if yaw_return_s is not None:
+        yaw, yaw_rate = coordinated_yaw(thrust_vec, sample.jerk, yaw, yaw_rate, m, dt, yaw_return_s)
+    euler, thrust = attitude_and_thrust(thrust_vec, yaw)
     roll, pitch = euler[:, 0], euler[:, 1]
-    b1 = np.column_stack(
-        [np.cos(pitch) * np.cos(sample.yaw), np.cos(pitch) * np.sin(sample.yaw), -np.sin(pitch)]
-    )
+    b1 = np.column_stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), -np.sin(pitch)])
     b2 = np.cross(thrust_vec / thrust[:, None], b1)
     q = -m * np.einsum("ij,ij->i", sample.jerk, b1) / thrust
     p = m * np.einsum("ij,ij->i", sample.jerk, b2) / thrust
-    r = (sample.yaw_rate * np.cos(pitch) - np.sin(roll) * q) / np.cos(roll)
+    r = (yaw_rate * np.cos(pitch) - np.sin(roll) * q) / np.cos(roll)
     rates = np.column_stack([p, q, r])
-    dt = float(t_s[1] - t_s[0]) if len(t_s) > 1 else 1.0
     rates_dot = np.gradient(rates, dt, axis=0) if len(t_s) > 1 else np.zeros_like(rates)
     inertia = np.array(vehicle.inertia_kg_m2)
     torque = rates_dot * inertia + np.cross(rates, rates * inertia)
-    state = np.column_stack([sample.pos, roll, pitch, sample.yaw, sample.vel, rates])
+    state = np.column_stack([sample.pos, roll, pitch, yaw, sample.vel, rates])
     wrench = np.column_stack([thrust, torque])
     wrench_rate = np.gradient(wrench, dt, axis=0) if len(t_s) > 1 else np.zeros_like(wrench)
     return Reference(t_s, state, wrench, wrench_rate, thrust_vec, dt)
 
 
-def reference_margins(vehicle: Vehicle, reference: Reference) -> tuple[float, float]:
-    """(max tilt in rad, max rotor thrust as a share of its limit) a reference asks for."""
+def reference_margins(vehicle: Vehicle, reference: Reference) -> tuple[float, float, float]:
+    """(max tilt in rad, max and min rotor thrust as shares of the rotor limit) a reference needs.
+
+    Yaw torque is left out: the mixer gives it up first when the rotors cannot make it all.
+    """
     tilt = np.arccos(np.clip(np.cos(reference.state[:, 3]) * np.cos(reference.state[:, 4]), -1, 1))
-    rotor = Mixer.for_vehicle(vehicle).rotor_thrusts(reference.wrench.T)
-    return float(tilt.max()), float(rotor.max() / vehicle.motor_thrust_max_n)
+    wrench = reference.wrench.copy()
+    wrench[:, 3] = 0.0
+    rotor = Mixer.for_vehicle(vehicle).rotor_thrusts(wrench.T) / vehicle.motor_thrust_max_n
+    return float(tilt.max()), float(rotor.max()), float(rotor.min())
 
 
 def fastest_feasible_duration(
@@ -109,17 +147,23 @@ def fastest_feasible_duration(
     start_ned,
     end_ned,
     tilt_max_rad: float,
-    thrust_share_max: float = 0.85,
-    dt_s: float = 0.005,
+    profile=smoothstep7,
+    rotor_share_max: float = 0.92,
+    dt_s: float = 0.002,
 ) -> float:
-    """Shortest `SmoothMove` duration whose flat reference stays within the tilt limit and a
-    share of rotor thrust, found by bisection: a step shaped to the vehicle's limits."""
+    """Shortest `SmoothMove` duration whose flat reference stays within the tilt limit and the
+    rotor limits (with a margin for feedback), by bisection: a step shaped to the vehicle.
+    """
+    idle_share = vehicle.motor_thrust_min_n / vehicle.motor_thrust_max_n
+    rotor_share_min = idle_share + (1.0 - rotor_share_max)
 
     def feasible(duration: float) -> bool:
-        move = SmoothMove(start_ned, end_ned, duration)
-        ref = flat_reference(vehicle, move, np.arange(0.0, duration + dt_s, dt_s))
-        tilt, thrust_share = reference_margins(vehicle, ref)
-        return tilt <= tilt_max_rad and thrust_share <= thrust_share_max
+        move = SmoothMove(start_ned, end_ned, duration, profile=profile)
+        ref = flat_reference(vehicle, move, np.arange(-0.1, duration + 0.1, dt_s))
+        tilt, rotor_max, rotor_min = reference_margins(vehicle, ref)
+        return (
+            tilt <= tilt_max_rad and rotor_max <= rotor_share_max and rotor_min >= rotor_share_min
+        )
 
     lo, hi = 0.05, 0.5
     while not feasible(hi):

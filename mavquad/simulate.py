@@ -16,7 +16,39 @@ from mavquad.reference import flat_reference
 from mavquad.vehicle import Vehicle
 from sitl.physics import Plant
 
-LOG_COLUMNS = ["t", "x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz", "p", "q", "r", "x_ref", "y_ref", "z_ref", "yaw_ref", "m1", "m2", "m3", "m4", "thrust_n", "tau_x", "tau_y", "tau_z", "force_x_hat", "force_y_hat", "force_z_hat", "solve_ms", "fallback", "saturated"]
+LOG_COLUMNS = [
+    "t",
+    "x",
+    "y",
+    "z",
+    "roll",
+    "pitch",
+    "yaw",
+    "vx",
+    "vy",
+    "vz",
+    "p",
+    "q",
+    "r",
+    "x_ref",
+    "y_ref",
+    "z_ref",
+    "yaw_ref",
+    "m1",
+    "m2",
+    "m3",
+    "m4",
+    "thrust_n",
+    "tau_x",
+    "tau_y",
+    "tau_z",
+    "force_x_hat",
+    "force_y_hat",
+    "force_z_hat",
+    "solve_ms",
+    "fallback",
+    "saturated",
+]
 
 
 @dataclass
@@ -37,9 +69,7 @@ def fly(
     control_dt_s: float = 0.01,
     sensors=None,
 ) -> FlightResult:
-    """Fly `trajectory` for duration_s with `controller` against `plant`; returns the log.
-
-    """
+    """Fly `trajectory` for duration_s with `controller` against `plant`; returns the log."""
     ticks = int(round(duration_s / control_dt_s))
     horizon = getattr(controller, "horizon", 0)
     t_grid = np.arange(ticks + horizon + 1) * control_dt_s

@@ -50,6 +50,45 @@ def smoothstep7(tau: np.ndarray) -> tuple[np.ndarray, ...]:
     return s, ds, dds, ddds
 
 
+class SCurveProfile:
+    """Rest-to-rest profile on τ ∈ [0, 1] with acceleration plateaus: a smoothed bang-bang.
+
+    The acceleration rises to +A, switches to -A around the middle and returns to 0, each
+    transition a `smoothstep7` over `transition` (a share of the duration, ≤ 0.25), so jerk
+    and snap stay continuous.  Closer to time-optimal than one polynomial: for the same peak
+    acceleration it arrives sooner.  Position and velocity are integrated once on a fine table.
+    """
+
+    def __init__(self, transition: float = 0.2, table_points: int = 20001):
+        if not 0.0 < transition <= 0.25:
+            raise ValueError(f"transition must be in (0, 0.25], got {transition}")
+        self.transition = transition
+        tau = np.linspace(0.0, 1.0, table_points)
+        acc, _ = self._acceleration(tau)
+        step = np.diff(tau)
+        vel = np.concatenate([[0.0], np.cumsum(0.5 * (acc[1:] + acc[:-1]) * step)])
+        pos = np.concatenate([[0.0], np.cumsum(0.5 * (vel[1:] + vel[:-1]) * step)])
+        self._scale = 1.0 / pos[-1]
+        self._tau, self._vel, self._pos = tau, vel * self._scale, pos * self._scale
+
+    def _acceleration(self, tau):
+        r = self.transition
+        up, d_up = smoothstep7(tau / r)[:2]
+        mid, d_mid = smoothstep7((tau - 0.5 + r) / (2 * r))[:2]
+        down, d_down = smoothstep7((tau - 1.0 + r) / r)[:2]
+        return up - 2 * mid + down, d_up / r - d_mid / r + d_down / r
+
+    def __call__(self, tau) -> tuple[np.ndarray, ...]:
+        tau = np.clip(tau, 0.0, 1.0)
+        acc, jerk = self._acceleration(tau)
+        return (
+            np.interp(tau, self._tau, self._pos),
+            np.interp(tau, self._tau, self._vel),
+            acc * self._scale,
+            jerk * self._scale,
+        )
+
+
 def ramped_phase(t: np.ndarray, omega: float, ramp_s: float) -> tuple[np.ndarray, ...]:
     """Phase whose speed ramps from 0 to omega as omega s(t/ramp), with its 3 derivatives."""
     s, ds, dds, _ = smoothstep7(t / ramp_s)
@@ -77,22 +116,26 @@ class Hover:
 class SmoothMove:
     """Rest at `start`, move to `end` along a straight line in `duration_s`, rest there.
 
-    Uses `smoothstep7`, so it is a step shaped to be flyable when duration_s is chosen from
-    the vehicle's limits (`mavquad.reference.fastest_feasible_duration`), and the paper's line
-    experiment when slower.
+    `profile` maps τ ∈ [0, 1] to (s, ds/dτ, d²s/dτ², d³s/dτ³), s from 0 to 1: `smoothstep7`
+    or an `SCurveProfile`.  With the duration chosen from the vehicle's limits
+    (`mavquad.reference.fastest_feasible_duration`) it is a step shaped to be flyable; slower,
+    it is the paper's line experiment.
     """
 
-    def __init__(self, start_ned, end_ned, duration_s: float, t_start_s: float = 0.0):
+    def __init__(
+        self, start_ned, end_ned, duration_s: float, t_start_s: float = 0.0, profile=smoothstep7
+    ):
         if duration_s <= 0:
             raise ValueError(f"duration_s must be > 0, got {duration_s}")
         self.start_ned = np.asarray(start_ned, dtype=float)
         self.end_ned = np.asarray(end_ned, dtype=float)
         self.duration_s = duration_s
         self.t_start_s = t_start_s
+        self.profile = profile
 
     def sample(self, t) -> TrajectorySample:
         t = np.asarray(t, dtype=float)
-        s, ds, dds, ddds = smoothstep7((t - self.t_start_s) / self.duration_s)
+        s, ds, dds, ddds = self.profile((t - self.t_start_s) / self.duration_s)
         delta = self.end_ned - self.start_ned
         d = self.duration_s
         k = len(t)

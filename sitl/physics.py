@@ -18,7 +18,6 @@ from mavquad.model import NX, derivative
 from mavquad.vehicle import Vehicle
 
 
-
 class Plant:
     """One simulated quadcopter; commands are rotor thrusts (N), the clock is simulated time."""
 
