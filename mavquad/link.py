@@ -1,0 +1,312 @@
+"""MAVLink 2 link shared by the SITL and the offboard controller.
+
+A MavLink is one pymavlink codec over one transport (UDP, TCP or serial, see transports.py),
+with counters and an optional tlog. Malformed or rejected input is counted, never raised.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hashlib
+import hmac
+import logging
+import re
+import struct
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from types import SimpleNamespace
+
+from pymavlink.dialects.v20 import common as mavlink2
+from pymavlink.dialects.v20.common import MAVLink_message
+
+from mavquad.transports import LinkError, Transport, open_transport, parse_url
+
+__all__ = ["LinkError", "LinkStats", "MavLink"]
+
+logger = logging.getLogger(__name__)
+
+RX_QUEUE_MAX = 10_000  # received messages kept for recv(); the oldest is dropped beyond this
+FLUSH_PERIOD = 0.5  # s between tlog flushes (the most a kill -9 can lose)
+
+_V1, _V2 = 0xFE, 0xFD  # start-of-frame markers
+_MAGIC = re.compile(rb"[\xfd\xfe]")
+_MAX_FRAME = 280  # MAVLink 2: 10 header + 255 payload + 2 crc + 13 signature
+_SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
+_SETUP_SIGNING = mavlink2.MAVLINK_MSG_ID_SETUP_SIGNING  # carries the key: never logged
+_SIGNING_EPOCH_US = 1420070400 * 1_000_000  # 2015-01-01T00:00:00Z, origin of signing timestamps
+
+
+@dataclass
+class LinkStats:
+    """Counters of one link, for logs and STATUSTEXT."""
+
+    rx_packets: int = 0  # good messages delivered
+    rx_bytes: int = 0
+    tx_packets: int = 0
+    tx_dropped_no_peer: int = 0  # nobody to send to (udpin before a sender, tcp disconnected)
+    rx_bad_crc: int = 0
+    rx_bad_signature: int = 0  # wrong key, or a replayed / stale timestamp
+    rx_unsigned_rejected: int = 0
+    rx_junk_bytes: int = 0  # bytes outside any frame
+    rx_mavlink1: int = 0
+    rx_unknown_id: int = 0
+    rx_other_errors: int = 0
+    tx_errors: int = 0  # socket errors, and sends dropped because the transport's buffer was full
+    rx_queue_overflow: int = 0  # oldest queued messages dropped to keep RX_QUEUE_MAX
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _signing_now() -> int:
+    """Current time in MAVLink signing units (10 us since 2015-01-01)."""
+    return (time.time_ns() // 1000 - _SIGNING_EPOCH_US) // 10
+
+
+def _frame_size(buf: bytearray, pos: int) -> int:
+    """Length of the frame starting at buf[pos] (_MAX_FRAME while its header is incomplete)."""
+    if len(buf) - pos < 3:
+        return _MAX_FRAME
+    if buf[pos] == _V1:
+        return 8 + buf[pos + 1]
+    return 12 + buf[pos + 1] + (13 if buf[pos + 2] & _SIGNED else 0)
+
+
+class _Codec(mavlink2.MAVLink):
+    """pymavlink's codec, but a packet's timestamp only counts once its signature is verified.
+
+    pymavlink 2.4.50 records the timestamp before comparing signatures, so a single forged packet
+    with a future timestamp would make every genuine packet of that stream look like a replay.
+    """
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        digest = hashlib.sha256(self.signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+        return hmac.compare_digest(digest, bytes(msgbuf[-6:])) and super().check_signature(
+            msgbuf, srcSystem, srcComponent
+        )
+
+
+class MavLink:
+    """A MAVLink 2 endpoint; create it with `await MavLink.open(url, sysid, compid)`."""
+
+    def __init__(self, source_system: int, source_component: int) -> None:
+        self.mav = _Codec(SimpleNamespace(write=self._write), source_system, source_component)
+        self.stats = LinkStats()
+        self._queue: deque[MAVLink_message] = deque(maxlen=RX_QUEUE_MAX)
+        self._ready = asyncio.Event()
+        self._callback: Callable[[MAVLink_message], None] | None = None
+        self._peer: tuple | None = None
+        self._transport: Transport | None = None
+        self._tlog = None
+        self._flusher: asyncio.Task | None = None
+        self._closed = False
+
+    @classmethod
+    async def open(
+        cls,
+        url: str,
+        source_system: int,
+        source_component: int,
+        *,
+        tlog_path: str | Path | None = None,
+        signing_key: bytes | None = None,
+        accept_unsigned: Callable[[int], bool] | None = None,
+        source_port: int | None = None,
+    ) -> MavLink:
+        """Open the endpoint named by url; raise LinkError if it cannot be used."""
+        endpoint = parse_url(url)
+        if not 1 <= source_system <= 255 or not 0 <= source_component <= 255:
+            raise LinkError("source_system must be 1..255 and source_component 0..255")
+        if signing_key is not None and len(signing_key) != 32:
+            raise LinkError("signing_key must be 32 bytes")
+        if source_port is not None and endpoint.kind != "udpout":
+            raise LinkError("source_port only applies to udpout:")
+        link = cls(source_system, source_component)
+        if signing_key is not None:
+            link._setup_signing(bytes(signing_key), accept_unsigned)
+        link._transport = await open_transport(endpoint, link._feed, link.stats, source_port)
+        if tlog_path is not None:
+            try:
+                link._tlog = open(tlog_path, "ab")  # noqa: SIM115 - closed in close()
+            except OSError as exc:
+                await link.close()
+                reason = (exc.strerror or str(exc)).lower()
+                raise LinkError(f"cannot open tlog {tlog_path}: {reason}") from None
+        link._flusher = asyncio.create_task(link._housekeeping())
+        return link
+
+    def _setup_signing(self, key: bytes, accept_unsigned: Callable[[int], bool] | None) -> None:
+        signing = self.mav.signing
+        signing.secret_key, signing.link_id, signing.timestamp = key, 0, _signing_now()
+        signing.sign_outgoing = True
+        signing.allow_unsigned_callback = lambda _mav, msg_id: bool(
+            accept_unsigned is not None and accept_unsigned(msg_id)
+        )
+
+    def send(self, msg: MAVLink_message) -> None:
+        """Pack msg with our ids (signed if enabled) and send it; transport errors are counted."""
+        self.mav.send(msg)
+
+    def _write(self, packet: bytes) -> None:
+        """The codec's file.write: hand one packet to the transport and the tlog; never raises."""
+        if self._closed or self._transport is None:
+            self.stats.tx_dropped_no_peer += 1
+        elif self._transport.write(packet, self._peer):
+            self.stats.tx_packets += 1
+            self._log(packet)
+
+    def _feed(self, buf: bytearray, data: bytes, source: tuple | None, final: bool) -> None:
+        """Frame and decode received bytes; buf keeps a partial frame between stream chunks.
+
+        On a frame that fails its CRC we resynchronise one byte after its start marker rather
+        than skipping its claimed length (as pymavlink's parser does), so junk that looks like
+        a header cannot swallow the good frame behind it.
+        """
+        self.stats.rx_bytes += len(data)
+        buf += data
+        pos = 0
+        while pos < len(buf):
+            match = _MAGIC.search(buf, pos)
+            start = match.start() if match else len(buf)
+            self.stats.rx_junk_bytes += start - pos
+            pos = start
+            if pos == len(buf):
+                break
+            end = pos + _frame_size(buf, pos)
+            if end > len(buf) and not final:
+                break  # wait for the rest of this frame
+            if end <= len(buf) and self._decode(buf[pos:end], source):
+                pos = end
+            else:
+                self.stats.rx_junk_bytes += 1
+                pos += 1
+        del buf[:pos]
+
+    def _decode(self, frame: bytearray, source: tuple | None) -> bool:
+        """Decode one candidate frame, deliver or count it; False if it was not a real frame."""
+        stats = self.stats
+        if frame[0] == _V2 and frame[2] & ~_SIGNED:
+            stats.rx_other_errors += 1  # unknown incompat flag
+            return False
+        try:
+            msg = self.mav.decode(frame)
+        except mavlink2.MAVError as exc:
+            if exc.message != "Invalid signature":  # raised before the CRC passed: not a frame
+                if exc.message.startswith("invalid MAVLink CRC"):
+                    stats.rx_bad_crc += 1
+                else:
+                    stats.rx_other_errors += 1
+                return False
+            if frame[0] == _V1:
+                stats.rx_mavlink1 += 1
+            elif frame[2] & _SIGNED:
+                stats.rx_bad_signature += 1
+            else:
+                stats.rx_unsigned_rejected += 1
+            return True
+        except Exception:
+            stats.rx_other_errors += 1
+            return False
+        if isinstance(msg, mavlink2.MAVLink_unknown):
+            stats.rx_unknown_id += 1
+            return False  # no CRC extra to check it with: rescan its bytes
+        if frame[0] == _V1:
+            stats.rx_mavlink1 += 1
+            return True
+        stats.rx_packets += 1
+        if source is not None:
+            self._peer = source
+        self._log(frame)
+        if self._callback is not None:
+            try:
+                self._callback(msg)
+            except Exception:
+                logger.exception("on_message callback failed on %s", msg.get_type())
+            return True
+        if len(self._queue) == self._queue.maxlen:
+            stats.rx_queue_overflow += 1
+        self._queue.append(msg)
+        self._ready.set()
+        return True
+
+    async def recv(self, timeout: float | None = None) -> MAVLink_message | None:
+        """Next good message, or None after timeout seconds (or once the link is closed)."""
+        try:
+            async with asyncio.timeout(timeout):
+                while not self._queue:
+                    if self._closed:
+                        return None
+                    self._ready.clear()
+                    await self._ready.wait()
+        except TimeoutError:
+            return None
+        return self._queue.popleft()
+
+    def recv_nowait(self) -> list[MAVLink_message]:
+        """All good messages queued now, oldest first."""
+        messages = list(self._queue)
+        self._queue.clear()
+        return messages
+
+    def on_message(self, callback: Callable[[MAVLink_message], None] | None) -> None:
+        """Call callback(msg) for each good message as it is parsed, instead of queueing it."""
+        self._callback = callback
+
+    @property
+    def peer(self) -> tuple | None:
+        """Address of the last sender of a good message (udp, tcp)."""
+        return self._peer
+
+    @property
+    def local_address(self) -> tuple | None:
+        """Bound (host, port) of a udp or tcpin endpoint, e.g. to learn an ephemeral port."""
+        return self._transport.local_address if self._transport else None
+
+    def _log(self, packet: bytes | bytearray) -> None:
+        if self._tlog is None or int.from_bytes(packet[7:10], "little") == _SETUP_SIGNING:
+            return
+        try:
+            self._tlog.write(struct.pack(">Q", time.time_ns() // 1000) + packet)
+        except OSError as exc:
+            self._drop_tlog(exc)
+
+    def _drop_tlog(self, exc: OSError) -> None:
+        logger.error("tlog disabled: %s", exc)
+        with contextlib.suppress(OSError):
+            self._tlog.close()
+        self._tlog = None
+
+    async def _housekeeping(self) -> None:
+        """Flush the tlog to the OS and keep the signing clock at wall time, every FLUSH_PERIOD."""
+        signing = self.mav.signing
+        while True:
+            await asyncio.sleep(FLUSH_PERIOD)
+            if self._tlog is not None:
+                try:
+                    self._tlog.flush()
+                except OSError as exc:
+                    self._drop_tlog(exc)
+            if signing.secret_key is not None:  # pymavlink only adds 1 per packet sent
+                signing.timestamp = max(signing.timestamp, _signing_now())
+
+    async def close(self) -> None:
+        """Stop the flusher, close the transport, flush and close the tlog."""
+        if self._closed:
+            return
+        self._closed = True
+        self._ready.set()
+        if self._flusher is not None:
+            self._flusher.cancel()
+            await asyncio.gather(self._flusher, return_exceptions=True)
+        if self._transport is not None:
+            await self._transport.close()
+        if self._tlog is not None:
+            try:
+                self._tlog.close()
+            except OSError as exc:
+                logger.error("tlog close failed: %s", exc)
+            self._tlog = None
