@@ -14,6 +14,7 @@ by the motor time constant (`model_reference`).
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -55,6 +56,7 @@ class ControlOutput:
     saturated: bool
     fallback: bool = False
     solve_ms: float = 0.0
+    predicted_state: np.ndarray | None = None  # the model's 12-state one tick ahead
     info: dict = field(default_factory=dict)
 
 
@@ -88,7 +90,7 @@ class LQRController:
     """Discrete LQR on the error dynamics: u = u_ref - K (x - x_ref), then saturated."""
 
     name = "lqr"
-    horizon = 0
+    horizon = 1
 
     def __init__(self, vehicle: Vehicle, model: DiscreteModel, weights: Weights = Weights()):
         self.model = model
@@ -101,11 +103,24 @@ class LQRController:
     def law(self, x: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray) -> np.ndarray:
         return u_ref - self.gain @ state_error(x, x_ref)
 
+    def predict(self, x, x_ref, u_ref, u) -> np.ndarray:
+        """The model's 12-state one tick ahead under command u (refs hold two samples)."""
+        error = self.model.a @ state_error(x, x_ref[0]) + self.model.b @ (u - u_ref[0])
+        return x_ref[1, :NX] + error[:NX]
+
     def command(self, x, ref_state, ref_wrench, ref_wrench_rate) -> ControlOutput:
+        """The LQR law for this tick; the ref arrays hold at least two samples."""
+        started = time.perf_counter()
         x_ref, u_ref = model_reference(
-            self.model, self.tau_m_s, ref_state[:1], ref_wrench[:1], ref_wrench_rate[:1]
+            self.model, self.tau_m_s, ref_state[:2], ref_wrench[:2], ref_wrench_rate[:2]
         )
-        return saturated_output(self.mixer, self.law(x, x_ref[0], u_ref[0]))
+        u = self.law(x, x_ref[0], u_ref[0])
+        return saturated_output(
+            self.mixer,
+            u,
+            solve_ms=(time.perf_counter() - started) * 1e3,
+            predicted_state=self.predict(x, x_ref, u_ref, u),
+        )
 
 
 class OpenLoopController:

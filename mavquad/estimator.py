@@ -48,12 +48,14 @@ class OpenLoopLag:
         self.x[NX:] = initial_wrench if model.motor_lag else []
         self.force_ned = np.zeros(3)
 
-    def update(self, measurement: np.ndarray, wrench_command: np.ndarray):
-        """(state estimate, force estimate) after a measurement, given last tick's command."""
+    def update(self, measurement: np.ndarray | None, wrench_command: np.ndarray):
+        """(state estimate, force estimate) after a measurement (None: none arrived this tick,
+        keep the last), given last tick's command."""
         if self.model.motor_lag:
             lag = slice(NX, self.model.nx)
             self.x[lag] = self.model.a[lag, lag] @ self.x[lag] + self.model.b[lag] @ wrench_command
-        self.x[:NX] = measurement
+        if measurement is not None:
+            self.x[:NX] = measurement
         return self.x, self.force_ned
 
 
@@ -101,8 +103,9 @@ class KalmanEstimator:
             self.z[NX:nx] = initial_wrench
         self._lag = slice(NX, nx)
 
-    def update(self, measurement: np.ndarray, wrench_command: np.ndarray):
-        """Predict over one period with last tick's command, correct with this measurement."""
+    def update(self, measurement: np.ndarray | None, wrench_command: np.ndarray):
+        """Predict over one period with last tick's command, correct with this measurement
+        (None: none arrived this tick, predict only)."""
         z, model = self.z, self.model
         force = z[self.nx :]
         if model.motor_lag:
@@ -113,6 +116,8 @@ class KalmanEstimator:
         else:
             delivered = wrench_command
         z[:NX] = _rk4(z[:NX], delivered, force, model.dt_s, self.mass_kg, self.inertia)
+        if measurement is None:
+            return z[: self.nx], z[self.nx :]
         innovation = measurement[self.measured] - self.c @ z
         if self.yaw_row is not None:
             innovation[self.yaw_row] = (innovation[self.yaw_row] + np.pi) % (2 * np.pi) - np.pi

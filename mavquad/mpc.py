@@ -6,7 +6,7 @@ horizon (`mavquad.control`), so the cost is fixed and the reference preview ente
     min  Σ_k e_kᵀ Q e_k + δu_kᵀ R δu_k + e_Nᵀ P e_N               P: discrete Riccati solution
     s.t. e_0 = x̂ - x_ref,0,   e_{k+1} = A e_k + B δu_k
          f_min ≤ M⁻¹ (u_ref,k + δu_k) ≤ f_max                    every rotor within its limits
-         x_ref,k + e_k inside the tilt polygon and above the floor   for k = 1 … N
+         x_ref,k + e_k inside the tilt polygon and above the floor   for k = 1 … N (soft)
 
 With P from the Riccati equation the MPC equals the LQR wherever no constraint is active.
 A solve that fails or hits its iteration limit falls back to the saturated LQR for that tick.
@@ -31,6 +31,7 @@ from mavquad.control import (
 )
 from mavquad.linear import DiscreteModel
 from mavquad.mixer import Mixer
+from mavquad.model import NX
 from mavquad.vehicle import Vehicle
 
 # The tilt limit as a 16-gon inscribed in the circle roll² + pitch² ≤ t² (which itself holds
@@ -40,6 +41,10 @@ _TILT_NORMALS = np.array(
     [(math.cos(a), math.sin(a)) for a in np.arange(_TILT_SIDES // 2) * 2 * math.pi / _TILT_SIDES]
 )
 _TILT_INSCRIBED = math.cos(math.pi / _TILT_SIDES)
+# Tilt and floor are soft: a slack per stage with an exact (linear) and a quadratic penalty, so
+# the QP stays feasible when the state starts outside them (a gust) and returns inside.
+SLACK_LINEAR = 1e3
+SLACK_QUADRATIC = 1e4
 
 
 class MPCController:
@@ -75,45 +80,76 @@ class MPCController:
     def _build(self, tilt_max_rad: float, eps: float, max_iter: int) -> None:
         n, nx, nu = self.horizon, self.model.nx, 4
         a, b = self.model.a, self.model.b
+        sides = len(_TILT_NORMALS)
         self._nxv = (n + 1) * nx
+        widths = (self._nxv, n * nu, n, n)  # errors, input corrections, tilt and floor slacks
+
+        def block_row(*parts):
+            """One block row of the constraint matrix: a part (or None) per variable group."""
+            rows = next(p.shape[0] for p in parts if p is not None)
+            return sparse.hstack(
+                [
+                    sparse.csc_matrix((rows, w)) if p is None else p
+                    for p, w in zip(parts, widths, strict=True)
+                ]
+            )
+
+        later = sparse.hstack([sparse.csc_matrix((n, 1)), sparse.eye(n)])  # stages 1..N
+        tilt_rows = np.zeros((sides, nx))
+        tilt_rows[:, 3:5] = _TILT_NORMALS
+        floor_row = np.zeros((1, nx))
+        floor_row[0, 2] = 1.0
+        per_stage = sparse.kron(sparse.eye(n), np.ones((sides, 1)))
+        tilt = sparse.kron(later, tilt_rows)
+        first_input = sparse.vstack([sparse.csc_matrix((1, n)), sparse.eye(n)])
+        constraints = sparse.vstack(
+            [
+                block_row(
+                    sparse.kron(sparse.eye(n + 1), -sparse.eye(nx))
+                    + sparse.kron(sparse.eye(n + 1, k=-1), a),
+                    sparse.kron(first_input, b),
+                    None,
+                    None,
+                ),
+                block_row(None, sparse.kron(sparse.eye(n), self.mixer.inverse), None, None),
+                block_row(tilt, None, -per_stage, None),  # n·angles - s ≤ bound
+                block_row(tilt, None, per_stage, None),  # n·angles + s ≥ -bound
+                block_row(sparse.kron(later, floor_row), None, None, -sparse.eye(n)),
+                block_row(None, None, sparse.eye(n), None),
+                block_row(None, None, None, sparse.eye(n)),
+            ],
+            format="csc",
+        )
         cost = sparse.block_diag(
             [
                 sparse.kron(sparse.eye(n), self.q),
                 self.lqr.riccati,
                 sparse.kron(sparse.eye(n), self.r),
+                SLACK_QUADRATIC * sparse.eye(2 * n),
             ],
             format="csc",
         )
-        dynamics = sparse.hstack(
-            [
-                sparse.kron(sparse.eye(n + 1), -sparse.eye(nx))
-                + sparse.kron(sparse.eye(n + 1, k=-1), a),
-                sparse.kron(sparse.vstack([sparse.csc_matrix((1, n)), sparse.eye(n)]), b),
-            ]
-        )
-        rotor = sparse.hstack(
-            [sparse.csc_matrix((n * nu, self._nxv)), sparse.kron(sparse.eye(n), self.mixer.inverse)]
-        )
-        tilt_rows = np.zeros((len(_TILT_NORMALS), nx))
-        tilt_rows[:, 3:5] = _TILT_NORMALS
-        floor_row = np.zeros((1, nx))
-        floor_row[0, 2] = 1.0
-        later = sparse.hstack([sparse.csc_matrix((n, 1)), sparse.eye(n)])  # stages 1..N
-        state_rows = sparse.vstack([tilt_rows, floor_row])
-        states = sparse.hstack(
-            [sparse.kron(later, state_rows), sparse.csc_matrix((state_rows.shape[0] * n, n * nu))]
-        )
-        constraints = sparse.vstack([dynamics, rotor, states], format="csc")
+        linear_cost = np.zeros(cost.shape[0])
+        linear_cost[-2 * n :] = SLACK_LINEAR
         self._tilt_rows = tilt_rows[:, 3:5]
-        self._tilt_bound = np.full(len(_TILT_NORMALS), _TILT_INSCRIBED * tilt_max_rad)
+        self._tilt_bound = _TILT_INSCRIBED * tilt_max_rad
         self._lower = np.zeros(constraints.shape[0])
         self._upper = np.zeros(constraints.shape[0])
-        self._rotor_rows = slice(self._nxv, self._nxv + n * nu)
-        self._state_rows = slice(self._nxv + n * nu, None)
+        start = self._nxv
+        self._rotor_rows = slice(start, start + n * nu)
+        start += n * nu
+        self._tilt_upper_rows = slice(start, start + n * sides)
+        self._tilt_lower_rows = slice(start + n * sides, start + 2 * n * sides)
+        start += 2 * n * sides
+        self._floor_rows = slice(start, start + n)
+        self._lower[self._tilt_upper_rows] = -np.inf
+        self._upper[self._tilt_lower_rows] = np.inf
+        self._lower[self._floor_rows] = -np.inf
+        self._upper[start + n :] = np.inf  # slacks ≥ 0
         self._solver = osqp.OSQP()
         self._solver.setup(
             cost,
-            np.zeros(cost.shape[0]),
+            linear_cost,
             constraints,
             self._lower,
             self._upper,
@@ -139,20 +175,20 @@ class MPCController:
         rotor_ref = (u_ref[:n] @ self.mixer.inverse.T).ravel()
         lower[self._rotor_rows] = self.mixer.thrust_min_n - rotor_ref
         upper[self._rotor_rows] = self.mixer.thrust_max_n - rotor_ref
-        tilt_ref = x_ref[1:, 3:5] @ self._tilt_rows.T
-        floor = max(self._floor_z_ned, x[2]) - x_ref[1:, 2]
-        states_lower = np.column_stack([-self._tilt_bound - tilt_ref, np.full(n, -np.inf)])
-        states_upper = np.column_stack([self._tilt_bound - tilt_ref, floor])
-        lower[self._state_rows] = states_lower.ravel()
-        upper[self._state_rows] = states_upper.ravel()
+        tilt_ref = (x_ref[1:, 3:5] @ self._tilt_rows.T).ravel()
+        upper[self._tilt_upper_rows] = self._tilt_bound - tilt_ref
+        lower[self._tilt_lower_rows] = -self._tilt_bound - tilt_ref
+        upper[self._floor_rows] = max(self._floor_z_ned, x[2]) - x_ref[1:, 2]
         self._solver.update(l=lower, u=upper)
         result = self._solver.solve()
         if result.info.status_val == self._solved:
             du = result.x[self._nxv : self._nxv + 4]
             u = u_ref[0] + du
+            predicted = x_ref[1, :NX] + result.x[nx : nx + NX]
             fallback = False
         else:
             u = self.lqr.law(x, x_ref[0], u_ref[0])
+            predicted = self.lqr.predict(x, x_ref, u_ref, u)
             fallback = True
             self.fallback_count += 1
         solve_ms = (time.perf_counter() - started) * 1e3
@@ -161,5 +197,6 @@ class MPCController:
             u,
             fallback=fallback,
             solve_ms=solve_ms,
+            predicted_state=predicted,
             info={"iterations": result.info.iter, "status": result.info.status},
         )

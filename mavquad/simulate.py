@@ -12,43 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mavquad.flightlog import LOG_COLUMNS
 from mavquad.reference import flat_reference
 from mavquad.vehicle import Vehicle
 from sitl.physics import Plant
-
-LOG_COLUMNS = [
-    "t",
-    "x",
-    "y",
-    "z",
-    "roll",
-    "pitch",
-    "yaw",
-    "vx",
-    "vy",
-    "vz",
-    "p",
-    "q",
-    "r",
-    "x_ref",
-    "y_ref",
-    "z_ref",
-    "yaw_ref",
-    "m1",
-    "m2",
-    "m3",
-    "m4",
-    "thrust_n",
-    "tau_x",
-    "tau_y",
-    "tau_z",
-    "force_x_hat",
-    "force_y_hat",
-    "force_z_hat",
-    "solve_ms",
-    "fallback",
-    "saturated",
-]
 
 
 @dataclass
@@ -68,12 +35,13 @@ def fly(
     duration_s: float,
     control_dt_s: float = 0.01,
     sensors=None,
+    yaw_return_s: float | None = 2.0,
 ) -> FlightResult:
     """Fly `trajectory` for duration_s with `controller` against `plant`; returns the log."""
     ticks = int(round(duration_s / control_dt_s))
     horizon = getattr(controller, "horizon", 0)
     t_grid = np.arange(ticks + horizon + 1) * control_dt_s
-    reference = flat_reference(vehicle, trajectory, t_grid)
+    reference = flat_reference(vehicle, trajectory, t_grid, yaw_return_s)
     rows = np.zeros((ticks, len(LOG_COLUMNS)))
     wrench_command = plant.wrench()
     thrust_max = vehicle.motor_thrust_max_n

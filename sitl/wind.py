@@ -80,14 +80,24 @@ class NoWind:
 
 
 class ConstantWind:
-    """Steady uniform wind, the mean-wind part of a composite."""
+    """Steady uniform wind, the mean-wind part of a composite.
 
-    def __init__(self, velocity_ned: Sequence[float]) -> None:
+    With rise_s > 0 it builds up from calm along a half cosine over that time (a wind that
+    arrives, instead of a step no real airframe meets), then stays constant.
+    """
+
+    def __init__(self, velocity_ned: Sequence[float], rise_s: float = 0.0) -> None:
         self._v = _vec3("velocity_ned", velocity_ned)
+        if not (math.isfinite(rise_s) and rise_s >= 0):
+            raise ValueError(f"rise_s must be >= 0, got {rise_s}")
+        self._rise_s = rise_s
 
     def velocity_ned(self, t: float) -> tuple[float, float, float]:
-        """Return the constant wind vector, m/s NED."""
-        return self._v
+        """Return the wind vector at time t, m/s NED."""
+        if t >= self._rise_s:
+            return self._v
+        k = 0.5 * (1.0 - math.cos(math.pi * max(t, 0.0) / self._rise_s))
+        return (k * self._v[0], k * self._v[1], k * self._v[2])
 
 
 class DiscreteGust:

@@ -1,0 +1,105 @@
+"""The `mavquad` command: experiments in process, flying a vehicle over MAVLink, reports, plots.
+
+Bad input ends with one line on stderr and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from mavquad.vehicle import VehicleError
+
+EXIT_USAGE = 2
+
+
+def _experiment(args) -> int:
+    from mavquad.experiments import NAMES, run_all, run_experiment
+    from mavquad.tables import table_ii, table_iii
+    from mavquad.vehicle import load_vehicle
+
+    controllers = ("mpc", "lqr") if args.controller == "both" else (args.controller,)
+    out = Path(args.out)
+    if args.name == "all":
+        results = run_all(out, args.vehicle, args.seed, controllers)
+        summary = (
+            "Table II: step to (1, 1, 1) m\n\n" + table_ii(results) + "\n\n"
+            "Table III, measured\n\n" + table_iii(results) + "\n"
+        )
+        (out / "summary.md").write_text(summary)
+        (out / "summary.json").write_text(json.dumps(results, indent=2))
+        print(summary)
+        print(f"wrote {out}/<experiment>/ (metrics.json, CSV, PNG) and {out}/summary.md")
+        return 0
+    if args.name not in NAMES:
+        raise ValueError(f"unknown experiment {args.name!r}: choose from {', '.join(NAMES)}, all")
+    result = run_experiment(args.name, out, load_vehicle(args.vehicle), args.seed, controllers)
+    print(json.dumps(result["runs"], indent=2))
+    print(f"wrote {out / args.name}")
+    return 0
+
+
+def _report(args) -> int:
+    from mavquad.report import report
+
+    print(json.dumps(report(Path(args.log_dir)), indent=2))
+    return 0
+
+
+def _plot(args) -> int:
+    from mavquad.report import plot
+
+    for path in plot(Path(args.log_dir)):
+        print(path)
+    return 0
+
+
+def _fly(args) -> int:
+    from mavquad.offboard import run_from_args
+
+    return run_from_args(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mavquad", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    exp = sub.add_parser("experiment", help="reproduce the paper's experiments in process")
+    exp.add_argument("name", help="openloop, step, line, spiral, noise, wind, mismatch or all")
+    exp.add_argument("--controller", choices=("mpc", "lqr", "both"), default="both")
+    exp.add_argument("--out", default="out", help="output folder (default: out)")
+    exp.add_argument("--seed", type=int, default=0)
+    exp.add_argument("--vehicle", default="default", help="shipped vehicle name or TOML path")
+    exp.set_defaults(func=_experiment)
+
+    rep = sub.add_parser("report", help="print metrics.json of a flight log folder")
+    rep.add_argument("log_dir")
+    rep.set_defaults(func=_report)
+
+    plot = sub.add_parser("plot", help="write paper-style figures of a flight log folder")
+    plot.add_argument("log_dir")
+    plot.set_defaults(func=_plot)
+
+    fly = sub.add_parser("fly", help="fly a MAVLink vehicle offboard (mavquad-sitl, PX4, ...)")
+    from mavquad.offboard import add_arguments
+
+    add_arguments(fly)
+    fly.set_defaults(func=_fly)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (VehicleError, ValueError, OSError) as exc:
+        print(f"mavquad: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

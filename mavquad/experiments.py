@@ -1,0 +1,249 @@
+"""The paper's experiments, in process: open loop, step, line, spiral, noise, wind, mismatch.
+
+Each experiment is a list of runs (a label, a controller configuration and a plant set-up);
+`run_experiment` flies them, writes metrics.json, one CSV per run and paper-style plots into
+its folder, and returns the metrics.  Positions from the paper (z up) enter through
+`frames.paper_to_ned`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from mavquad.config import ControllerConfig
+from mavquad.estimator import MEASURED_POSE, NoiseLevels
+from mavquad.flightlog import write_csv
+from mavquad.frames import paper_to_ned
+from mavquad.linear import continuous_model
+from mavquad.metrics import flight_metrics, steady_state_error_m
+from mavquad.plots import plot_flight, plot_openloop
+from mavquad.reference import fastest_feasible_duration
+from mavquad.simulate import fly
+from mavquad.trajectories import Helix, Hover, SCurveProfile, SmoothMove
+from mavquad.vehicle import Vehicle, load_vehicle
+from sitl.physics import Plant
+from sitl.sensors import SensorNoise
+from sitl.wind import CompositeWind, ConstantWind, DrydenTurbulence
+
+NAMES = ("openloop", "step", "line", "spiral", "noise", "wind", "mismatch")
+PAPER_TABLE_II = {  # axis: (rise s, settle s, overshoot %), the paper's MPC step to (1, 1, 1) m
+    "x": (0.72, 2.091, 4.143),
+    "y": (0.72, 2.063, 3.9725),
+    "z": (0.77, 1.745, 2.1275),
+}
+STEP_TARGET_PAPER = (1.0, 1.0, 1.0)
+STEP_TILT_MARGIN_DEG = 3.0  # the shaped step leaves this much tilt to the feedback
+STEP_PROFILE = SCurveProfile(0.2)
+WIND_50_KMH_MPS = 50 / 3.6
+WIND_RISE_S = 3.0
+LIGHT_W20_MPS = 15 * 0.514444  # MIL-F-8785C light turbulence: 15 knots at 20 ft
+HELIX_PERIOD_S = 8.0
+
+
+@dataclass
+class Run:
+    """One flight of an experiment."""
+
+    label: str
+    config: ControllerConfig
+    trajectory: object
+    duration_s: float
+    plant_vehicle: Vehicle | None = None  # None: the controller's own vehicle
+    wind: object = None
+    sensors: SensorNoise | None = None
+    ground_z_ned_m: float = 0.0
+    metrics_options: dict = field(default_factory=dict)
+
+
+def _both(config: ControllerConfig, **run) -> list[Run]:
+    """The same run with MPC and with LQR."""
+    return [Run(c, replace(config, controller=c), **run) for c in ("mpc", "lqr")]
+
+
+def step_trajectory(vehicle: Vehicle, config: ControllerConfig) -> SmoothMove:
+    """The paper's step from rest to (1, 1, 1) m, shaped to the vehicle's limits."""
+    start, end = np.zeros(3), paper_to_ned(STEP_TARGET_PAPER)
+    tilt = math.radians(config.tilt_max_deg - STEP_TILT_MARGIN_DEG)
+    duration = fastest_feasible_duration(vehicle, start, end, tilt, STEP_PROFILE)
+    return SmoothMove(start, end, duration, profile=STEP_PROFILE)
+
+
+def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConfig) -> list[Run]:
+    """The runs that make up one experiment."""
+    helix = Helix(paper_to_ned((0.0, 0.0, 1.0)), 1.0, HELIX_PERIOD_S, 0.1)
+    hover = Hover(paper_to_ned((0.0, 0.0, 2.0)))
+    after_first_period = {"rmse_after_s": HELIX_PERIOD_S}
+    if name == "openloop":
+        return [Run("openloop", replace(base, controller="openloop", estimator="none"), hover, 4.0)]
+    if name == "step":
+        # the paper starts at rest at its origin in the air: the ground is 5 m below
+        step = step_trajectory(vehicle, base)
+        options = {"step_axes": ("x", "y", "z")}
+        return _both(
+            base, trajectory=step, duration_s=5.0, ground_z_ned_m=5.0, metrics_options=options
+        )
+    if name == "line":
+        line = SmoothMove(paper_to_ned((0, 1, 3)), paper_to_ned((2, 2, 5)), 4.0, t_start_s=1.0)
+        return _both(base, trajectory=line, duration_s=8.0)
+    if name == "spiral":
+        return _both(
+            base,
+            trajectory=helix,
+            duration_s=3 * HELIX_PERIOD_S,
+            metrics_options=after_first_period,
+        )
+    if name == "noise":
+        noisy = replace(
+            base,
+            noise=NoiseLevels(position_m=0.02, attitude_rad=math.radians(0.5)),
+            measured=MEASURED_POSE,
+        )
+        sensors = SensorNoise(
+            sigma_position_m=0.02, sigma_attitude_rad=math.radians(0.5), seed=seed
+        )
+        return [
+            Run(
+                c,
+                replace(noisy, controller=c),
+                hover,
+                20.0,
+                sensors=sensors,
+                metrics_options={"rmse_after_s": 2.0},
+            )
+            for c in ("mpc", "lqr")
+        ]
+    if name == "wind":
+        # the wind arrives over WIND_RISE_S, then blows steadily; turbulence of MIL-F-8785C's
+        # "light" intensity (W20 = 15 kt) on top of it in the last run
+        steady = ConstantWind((WIND_50_KMH_MPS, 0.0, 0.0), rise_s=WIND_RISE_S)
+        light = DrydenTurbulence(
+            WIND_50_KMH_MPS, 2.0, sigma_scale=LIGHT_W20_MPS / WIND_50_KMH_MPS, seed=seed
+        )
+        options = {"rmse_after_s": 10.0}
+        runs = [
+            ("mpc", "mpc", "kalman", steady),
+            ("mpc_plain", "mpc", "none", steady),
+            ("lqr", "lqr", "kalman", steady),
+            ("mpc_dryden", "mpc", "kalman", CompositeWind(steady, light)),
+        ]
+        return [
+            Run(
+                label,
+                replace(base, controller=c, estimator=e),
+                hover,
+                20.0,
+                wind=w,
+                metrics_options=options,
+            )
+            for label, c, e, w in runs
+        ]
+    if name == "mismatch":
+        heavy = vehicle.scaled(mass_scale=1.2, inertia_scale=1.3)
+        step = step_trajectory(vehicle, base)
+        return [
+            *(
+                Run(
+                    f"{c}_step",
+                    replace(base, controller=c),
+                    step,
+                    5.0,
+                    plant_vehicle=heavy,
+                    ground_z_ned_m=5.0,
+                    metrics_options={"step_axes": ("x", "y", "z")},
+                )
+                for c in ("mpc", "lqr")
+            ),
+            *(
+                Run(
+                    f"{c}_helix",
+                    replace(base, controller=c),
+                    helix,
+                    3 * HELIX_PERIOD_S,
+                    plant_vehicle=heavy,
+                    metrics_options=after_first_period,
+                )
+                for c in ("mpc", "lqr")
+            ),
+        ]
+    raise ValueError(f"unknown experiment {name!r}: choose from {', '.join(NAMES)} or all")
+
+
+def fly_run(vehicle: Vehicle, run: Run):
+    """Fly one run in process; returns (log, metrics)."""
+    start = run.trajectory.start_ned if hasattr(run.trajectory, "start_ned") else np.zeros(3)
+    initial = np.zeros(12)
+    initial[:3] = start
+    plant = Plant(
+        run.plant_vehicle or vehicle, run.wind, state=initial, ground_z_ned_m=run.ground_z_ned_m
+    )
+    cfg = run.config
+    result = fly(
+        vehicle,
+        plant,
+        cfg.build_controller(vehicle),
+        cfg.build_estimator(vehicle, initial),
+        run.trajectory,
+        run.duration_s,
+        cfg.dt_s,
+        run.sensors,
+        cfg.yaw_return_s,
+    )
+    metrics = flight_metrics(result.log, cfg.tilt_max_deg, **run.metrics_options)
+    metrics["steady_state_error_m"] = steady_state_error_m(result.log, 5.0)
+    metrics["wall_s"] = result.wall_s
+    metrics["real_time_factor"] = run.duration_s / result.wall_s
+    return result.log, metrics
+
+
+def openloop_eigenvalues(vehicle: Vehicle) -> dict:
+    """Eigenvalues of the hover model: all at the origin (twelve integrators), so unstable."""
+    a, _, _ = continuous_model(vehicle, motor_lag=False)
+    eig = np.linalg.eigvals(a)
+    return {
+        "real": [float(v) for v in eig.real],
+        "imag": [float(v) for v in eig.imag],
+        "jordan_chains": "x, v and angle, rate pairs: double integrators, t and t^3 growth",
+    }
+
+
+def run_experiment(
+    name: str,
+    out_dir: Path,
+    vehicle: Vehicle,
+    seed: int = 0,
+    controllers=("mpc", "lqr"),
+    base: ControllerConfig | None = None,
+) -> dict:
+    """Fly an experiment's runs, write its files into out_dir/name, return its metrics."""
+    base = base or ControllerConfig()
+    folder = Path(out_dir) / name
+    folder.mkdir(parents=True, exist_ok=True)
+    runs = [
+        r
+        for r in experiment_runs(name, vehicle, seed, base)
+        if r.config.controller in controllers or r.config.controller == "openloop"
+    ]
+    logs, metrics = {}, {}
+    for run in runs:
+        logs[run.label], metrics[run.label] = fly_run(vehicle, run)
+        write_csv(folder / f"{run.label}.csv", logs[run.label])
+    result = {"experiment": name, "vehicle": vehicle.name, "seed": seed, "runs": metrics}
+    if name == "openloop":
+        result["eigenvalues"] = openloop_eigenvalues(vehicle)
+        plot_openloop(logs["openloop"], folder)
+    else:
+        plot_flight(logs, folder, title=f"{name} ({vehicle.name})")
+    (folder / "metrics.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def run_all(
+    out_dir: Path, vehicle_name: str = "default", seed: int = 0, controllers=("mpc", "lqr")
+) -> dict:
+    vehicle = load_vehicle(vehicle_name)
+    return {n: run_experiment(n, out_dir, vehicle, seed, controllers) for n in NAMES}
