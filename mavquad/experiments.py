@@ -42,6 +42,7 @@ STEP_PROFILE = SCurveProfile(0.2)
 WIND_50_KMH_MPS = 50 / 3.6
 WIND_RISE_S = 3.0
 LIGHT_W20_MPS = 15 * 0.514444  # MIL-F-8785C light turbulence: 15 knots at 20 ft
+DRYDEN_WIDE_TILT_DEG = 55.0
 HELIX_PERIOD_S = 8.0
 
 
@@ -131,7 +132,7 @@ def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConf
             ("lqr", "lqr", "kalman", steady),
             ("mpc_dryden", "mpc", "kalman", CompositeWind(steady, light)),
         ]
-        return [
+        flights = [
             Run(
                 label,
                 replace(base, controller=c, estimator=e),
@@ -142,6 +143,19 @@ def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConf
             )
             for label, c, e, w in runs
         ]
+        # holding against 50 km/h takes 41.5 deg of tilt: with a 45 deg limit the gusts win
+        wide = replace(base, controller="mpc", tilt_max_deg=DRYDEN_WIDE_TILT_DEG)
+        flights.append(
+            Run(
+                "mpc_dryden_tilt55",
+                wide,
+                hover,
+                20.0,
+                wind=CompositeWind(steady, light),
+                metrics_options=options,
+            )
+        )
+        return flights
     if name == "mismatch":
         heavy = vehicle.scaled(mass_scale=1.2, inertia_scale=1.3)
         step = step_trajectory(vehicle, base)

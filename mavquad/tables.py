@@ -89,9 +89,10 @@ def table_iii(results: dict) -> str:
         f"| Adaptability | wind 50 km/h, plain MPC (no force estimate): offset, mm | "
         f"{_fmt(plain, 1e3, 0)} | |"
     )
+    wide = _get(results, "wind", "mpc_dryden_tilt55", "rmse_m")
     lines.append(
-        f"| Adaptability | wind 50 km/h + Dryden turbulence: RMS error, mm | "
-        f"{_fmt(dryden, 1e3, 1)} | |"
+        "| Adaptability | wind 50 km/h + light Dryden turbulence: RMS error, mm "
+        f"(tilt limit 45 deg / 55 deg) | {_fmt(dryden, 1e3, 0)} / {_fmt(wide, 1e3, 1)} | |"
     )
     mismatch = [
         ("mass +20 %, inertia +30 %: step overshoot (worst axis), %", "step"),
