@@ -59,6 +59,7 @@ class Run:
     sensors: SensorNoise | None = None
     ground_z_ned_m: float = 0.0
     metrics_options: dict = field(default_factory=dict)
+    initial_offset: tuple = ()  # added to the 12-state at the start (state index, value) pairs
 
 
 def _both(config: ControllerConfig, **run) -> list[Run]:
@@ -80,7 +81,9 @@ def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConf
     hover = Hover(paper_to_ned((0.0, 0.0, 2.0)))
     after_first_period = {"rmse_after_s": HELIX_PERIOD_S}
     if name == "openloop":
-        return [Run("openloop", replace(base, controller="openloop", estimator="none"), hover, 4.0)]
+        # the hover wrench fed forward from a half-degree roll error: nothing pulls it back
+        feed_forward = replace(base, controller="openloop", estimator="none")
+        return [Run("openloop", feed_forward, hover, 4.0, initial_offset=((3, math.radians(0.5)),))]
     if name == "step":
         # the paper starts at rest at its origin in the air: the ground is 5 m below
         step = step_trajectory(vehicle, base)
@@ -192,6 +195,8 @@ def fly_run(vehicle: Vehicle, run: Run):
     start = run.trajectory.start_ned if hasattr(run.trajectory, "start_ned") else np.zeros(3)
     initial = np.zeros(12)
     initial[:3] = start
+    for index, value in run.initial_offset:
+        initial[index] += value
     plant = Plant(
         run.plant_vehicle or vehicle, run.wind, state=initial, ground_z_ned_m=run.ground_z_ned_m
     )

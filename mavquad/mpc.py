@@ -180,7 +180,7 @@ class MPCController:
         lower[self._tilt_lower_rows] = -self._tilt_bound - tilt_ref
         upper[self._floor_rows] = max(self._floor_z_ned, x[2]) - x_ref[1:, 2]
         self._solver.update(l=lower, u=upper)
-        result = self._solver.solve()
+        result = self._solver.solve(raise_error=False)
         if result.info.status_val == self._solved:
             du = result.x[self._nxv : self._nxv + 4]
             u = u_ref[0] + du
