@@ -44,6 +44,8 @@ _TILT_INSCRIBED = math.cos(math.pi / _TILT_SIDES)
 # Tilt and floor are soft: a slack per stage with an exact (linear) and a quadratic penalty, so
 # the QP stays feasible when the state starts outside them (a gust) and returns inside.
 SLACK_LINEAR = 1e3
+# Warm-started ticks converge in a few iterations; OSQP's default test every 25 wastes ~20
+CHECK_TERMINATION_EVERY = 5
 SLACK_QUADRATIC = 1e4
 
 
@@ -159,6 +161,7 @@ class MPCController:
             eps_abs=eps,
             eps_rel=eps,
             max_iter=max_iter,
+            check_termination=CHECK_TERMINATION_EVERY,
         )
         self._solved = osqp.SolverStatus.OSQP_SOLVED
 
