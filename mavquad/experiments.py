@@ -190,8 +190,9 @@ def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConf
     raise ValueError(f"unknown experiment {name!r}: choose from {', '.join(NAMES)} or all")
 
 
-def fly_run(vehicle: Vehicle, run: Run):
-    """Fly one run in process; returns (log, metrics)."""
+def fly_run(vehicle: Vehicle, run: Run, controller=None):
+    """Fly one run in process (with `controller` instead of the configured one, if given);
+    returns (log, metrics)."""
     start = run.trajectory.start_ned if hasattr(run.trajectory, "start_ned") else np.zeros(3)
     initial = np.zeros(12)
     initial[:3] = start
@@ -204,7 +205,7 @@ def fly_run(vehicle: Vehicle, run: Run):
     result = fly(
         vehicle,
         plant,
-        cfg.build_controller(vehicle),
+        controller or cfg.build_controller(vehicle),
         cfg.build_estimator(vehicle, initial),
         run.trajectory,
         run.duration_s,

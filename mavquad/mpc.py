@@ -76,6 +76,7 @@ class MPCController:
         self.q = weights.q_matrix(model.nx)
         self.r = weights.r_matrix()
         self.fallback_count = 0
+        self.eps, self.max_iter = eps, max_iter
         self._floor_z_ned = -floor_altitude_m
         self._build(tilt_max_rad, eps, max_iter)
 
@@ -133,20 +134,22 @@ class MPCController:
         )
         linear_cost = np.zeros(cost.shape[0])
         linear_cost[-2 * n :] = SLACK_LINEAR
-        self._tilt_rows = tilt_rows[:, 3:5]
-        self._tilt_bound = _TILT_INSCRIBED * tilt_max_rad
+        self.tilt_normals = tilt_rows[:, 3:5]
+        self.tilt_bound_rad = _TILT_INSCRIBED * tilt_max_rad
+        self.first_input = slice(self._nxv, self._nxv + nu)
+        self.cost_matrix, self.constraint_matrix = cost, constraints
         self._lower = np.zeros(constraints.shape[0])
         self._upper = np.zeros(constraints.shape[0])
         start = self._nxv
-        self._rotor_rows = slice(start, start + n * nu)
+        self.rotor_rows = slice(start, start + n * nu)
         start += n * nu
-        self._tilt_upper_rows = slice(start, start + n * sides)
-        self._tilt_lower_rows = slice(start + n * sides, start + 2 * n * sides)
+        self.tilt_upper_rows = slice(start, start + n * sides)
+        self.tilt_lower_rows = slice(start + n * sides, start + 2 * n * sides)
         start += 2 * n * sides
-        self._floor_rows = slice(start, start + n)
-        self._lower[self._tilt_upper_rows] = -np.inf
-        self._upper[self._tilt_lower_rows] = np.inf
-        self._lower[self._floor_rows] = -np.inf
+        self.floor_rows = slice(start, start + n)
+        self._lower[self.tilt_upper_rows] = -np.inf
+        self._upper[self.tilt_lower_rows] = np.inf
+        self._lower[self.floor_rows] = -np.inf
         self._upper[start + n :] = np.inf  # slacks ≥ 0
         self._solver = osqp.OSQP()
         self._solver.setup(
@@ -165,28 +168,32 @@ class MPCController:
         )
         self._solved = osqp.SolverStatus.OSQP_SOLVED
 
+    def bounds(self, x, x_ref, u_ref) -> tuple[np.ndarray, np.ndarray]:
+        """The QP's constraint bounds (l, u) for this tick: all that changes between ticks."""
+        n, nx = self.horizon, self.model.nx
+        lower, upper = self._lower, self._upper
+        lower[:nx] = upper[:nx] = -state_error(x, x_ref[0])
+        rotor_ref = (u_ref[:n] @ self.mixer.inverse.T).ravel()
+        lower[self.rotor_rows] = self.mixer.thrust_min_n - rotor_ref
+        upper[self.rotor_rows] = self.mixer.thrust_max_n - rotor_ref
+        tilt_ref = (x_ref[1:, 3:5] @ self.tilt_normals.T).ravel()
+        upper[self.tilt_upper_rows] = self.tilt_bound_rad - tilt_ref
+        lower[self.tilt_lower_rows] = -self.tilt_bound_rad - tilt_ref
+        upper[self.floor_rows] = max(self._floor_z_ned, x[2]) - x_ref[1:, 2]
+        return lower, upper
+
     def command(self, x, ref_state, ref_wrench, ref_wrench_rate) -> ControlOutput:
         """Solve for this tick; the ref arrays hold horizon + 1 samples from now."""
         started = time.perf_counter()
-        n, nx = self.horizon, self.model.nx
+        nx = self.model.nx
         x_ref, u_ref = model_reference(
             self.model, self.tau_m_s, ref_state, ref_wrench, ref_wrench_rate
         )
-        error = state_error(x, x_ref[0])
-        lower, upper = self._lower, self._upper
-        lower[:nx] = upper[:nx] = -error
-        rotor_ref = (u_ref[:n] @ self.mixer.inverse.T).ravel()
-        lower[self._rotor_rows] = self.mixer.thrust_min_n - rotor_ref
-        upper[self._rotor_rows] = self.mixer.thrust_max_n - rotor_ref
-        tilt_ref = (x_ref[1:, 3:5] @ self._tilt_rows.T).ravel()
-        upper[self._tilt_upper_rows] = self._tilt_bound - tilt_ref
-        lower[self._tilt_lower_rows] = -self._tilt_bound - tilt_ref
-        upper[self._floor_rows] = max(self._floor_z_ned, x[2]) - x_ref[1:, 2]
+        lower, upper = self.bounds(x, x_ref, u_ref)
         self._solver.update(l=lower, u=upper)
         result = self._solver.solve(raise_error=False)
         if result.info.status_val == self._solved:
-            du = result.x[self._nxv : self._nxv + 4]
-            u = u_ref[0] + du
+            u = u_ref[0] + result.x[self.first_input]
             predicted = x_ref[1, :NX] + result.x[nx : nx + NX]
             fallback = False
         else:

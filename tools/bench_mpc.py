@@ -1,0 +1,203 @@
+"""Benchmark the MPC tick, the same QP written in cvxpy, and a closed-loop flight; prints JSON.
+
+    python tools/bench_mpc.py --json            # full run (about a minute)
+    python tools/bench_mpc.py --json --quick    # a smaller sample
+
+What is timed:
+- mavquad: one MPC tick (`MPCController.command`: bounds update + OSQP solve + extraction) at
+  N = 20 with every constraint (rotors, soft tilt, soft floor), replayed over the ticks of a
+  recorded flight (the shaped step, then the helix) so that warm starts are as in flight;
+- cvxpy: the same QP in cvxpy's DPP form (parameters for everything that changes per tick),
+  solved with the same solver (OSQP) and the same settings; its first input is compared with
+  mavquad's on every tick, as a share of each wrench axis's full scale (rotor thrust, torque);
+  each runs its whole sequence on its own, so neither pays for the other's cache misses;
+- a 20 s in-process flight (1 kHz physics, 100 Hz MPC): wall-clock time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from mavquad.config import ControllerConfig
+from mavquad.control import model_reference
+from mavquad.experiments import experiment_runs, fly_run
+from mavquad.mpc import CHECK_TERMINATION_EVERY, SLACK_LINEAR, SLACK_QUADRATIC
+from mavquad.simulate import fly
+from mavquad.trajectories import Helix
+from mavquad.vehicle import load_vehicle
+from sitl.physics import Plant
+
+
+class Recorder:
+    """Wraps a controller and keeps the (x̂, reference window) of every tick it is asked."""
+
+    def __init__(self, controller):
+        self.controller, self.ticks = controller, []
+        self.horizon = controller.horizon
+
+    def command(self, x, *window):
+        self.ticks.append((x.copy(), *(w.copy() for w in window)))
+        return self.controller.command(x, *window)
+
+
+def record_ticks(vehicle, config, flights=(("step", "mpc"), ("spiral", "mpc")), max_ticks=None):
+    """The inputs of every MPC tick of the recorded flights."""
+    ticks = []
+    for experiment, label in flights:
+        run = next(r for r in experiment_runs(experiment, vehicle, 0, config) if r.label == label)
+        recorder = Recorder(run.config.build_controller(vehicle))
+        fly_run(vehicle, run, recorder)
+        ticks += recorder.ticks
+    return ticks[:max_ticks]
+
+
+class CvxpyMPC:
+    """The MPC's QP in cvxpy, natural form, DPP-compliant: only parameters change per tick."""
+
+    def __init__(self, mpc):
+        import cvxpy as cp
+
+        self.cp = cp
+        self.mpc = mpc
+        n, nx, nu = mpc.horizon, mpc.model.nx, 4
+        a, b = mpc.model.a, mpc.model.b
+        sides = len(mpc.tilt_normals)
+        self.e = cp.Variable((n + 1, nx))
+        self.du = cp.Variable((n, nu))
+        tilt_slack = cp.Variable(n, nonneg=True)
+        floor_slack = cp.Variable(n, nonneg=True)
+        self.e0 = cp.Parameter(nx)
+        self.rotor_lo, self.rotor_hi = cp.Parameter((n, nu)), cp.Parameter((n, nu))
+        self.tilt_lo, self.tilt_hi = cp.Parameter((n, sides)), cp.Parameter((n, sides))
+        self.floor_hi = cp.Parameter(n)
+        q_half = np.sqrt(np.diag(mpc.q))
+        r_half = np.sqrt(np.diag(mpc.r))
+        riccati_half = np.linalg.cholesky(mpc.lqr.riccati + 1e-12 * np.eye(nx)).T
+        cost = 0.5 * (
+            cp.sum_squares(self.e[:n] @ np.diag(q_half))
+            + cp.sum_squares(riccati_half @ self.e[n])
+            + cp.sum_squares(self.du @ np.diag(r_half))
+            + SLACK_QUADRATIC * (cp.sum_squares(tilt_slack) + cp.sum_squares(floor_slack))
+        ) + SLACK_LINEAR * (cp.sum(tilt_slack) + cp.sum(floor_slack))
+        tilt = self.e[1:, 3:5] @ mpc.tilt_normals.T
+        slack_columns = cp.reshape(tilt_slack, (n, 1), order="F") @ np.ones((1, sides))
+        rotors = self.du @ mpc.mixer.inverse.T
+        constraints = [
+            self.e[0] == self.e0,
+            self.e[1:] == self.e[:-1] @ a.T + self.du @ b.T,
+            rotors >= self.rotor_lo,
+            rotors <= self.rotor_hi,
+            tilt - slack_columns <= self.tilt_hi,
+            tilt + slack_columns >= self.tilt_lo,
+            self.e[1:, 2] - floor_slack <= self.floor_hi,
+        ]
+        self.problem = cp.Problem(cp.Minimize(cost), constraints)
+        assert self.problem.is_dpp()
+
+    def command(self, x, ref_state, ref_wrench, ref_wrench_rate):
+        """First input (commanded wrench) of the cvxpy solution for this tick."""
+        mpc, n, nu = self.mpc, self.mpc.horizon, 4
+        x_ref, u_ref = model_reference(
+            mpc.model, mpc.tau_m_s, ref_state, ref_wrench, ref_wrench_rate
+        )
+        lower, upper = (v.copy() for v in mpc.bounds(x, x_ref, u_ref))
+        self.e0.value = -lower[: mpc.model.nx]
+        self.rotor_lo.value = lower[mpc.rotor_rows].reshape(n, nu)
+        self.rotor_hi.value = upper[mpc.rotor_rows].reshape(n, nu)
+        self.tilt_hi.value = upper[mpc.tilt_upper_rows].reshape(n, -1)
+        self.tilt_lo.value = lower[mpc.tilt_lower_rows].reshape(n, -1)
+        self.floor_hi.value = upper[mpc.floor_rows]
+        self.problem.solve(
+            solver=self.cp.OSQP,
+            warm_start=True,
+            eps_abs=mpc.eps,
+            eps_rel=mpc.eps,
+            polishing=False,
+            check_termination=CHECK_TERMINATION_EVERY,
+            max_iter=mpc.max_iter,
+        )
+        return u_ref[0] + self.du.value[0]
+
+
+def percentiles_ms(samples_s) -> dict:
+    ms = np.asarray(samples_s) * 1e3
+    return {
+        "median": float(np.median(ms)),
+        "p99": float(np.percentile(ms, 99)),
+        "max": float(ms.max()),
+        "n": int(ms.size),
+    }
+
+
+def bench(quick: bool) -> dict:
+    vehicle = load_vehicle()
+    config = ControllerConfig(controller="mpc", horizon=20)
+    ticks = record_ticks(vehicle, config, max_ticks=600 if quick else None)
+    ours = config.build_controller(vehicle)
+    twin = config.build_controller(vehicle)  # supplies bounds for cvxpy, its own warm state
+    cvx = CvxpyMPC(twin)
+    # each solver runs its whole sequence alone, so neither pays for the other's cache misses
+    ours_s, outputs = [], []
+    for x, *window in ticks:
+        started = time.perf_counter()
+        outputs.append(ours.command(x, *window))
+        ours_s.append(time.perf_counter() - started)
+    cvx_s, diffs = [], []
+    scale = np.concatenate([[ours.mixer.thrust_max_n], ours.mixer.torque_scale_nm])
+    for (x, *window), out in zip(ticks, outputs, strict=True):
+        started = time.perf_counter()
+        wrench = cvx.command(x, *window)
+        cvx_s.append(time.perf_counter() - started)
+        if not out.fallback:
+            diffs.append(np.max(np.abs(wrench - out.wrench) / scale))
+    fallbacks = sum(out.fallback for out in outputs)
+    mpc = percentiles_ms(ours_s)
+    cvxpy = percentiles_ms(cvx_s)
+    return {
+        "horizon": 20,
+        "state_dim": ours.model.nx,
+        "qp": {
+            "variables": int(ours.cost_matrix.shape[0]),
+            "constraints": int(ours.constraint_matrix.shape[0]),
+        },
+        "mpc_tick_ms": mpc,
+        "cvxpy_tick_ms": cvxpy,
+        "speedup_median": cvxpy["median"] / mpc["median"],
+        "solution_max_difference_of_full_scale": float(np.max(diffs)) if diffs else None,
+        "solution_p99_difference_of_full_scale": float(np.percentile(diffs, 99)) if diffs else None,
+        "fallback_ticks": int(fallbacks),
+        "closed_loop_20s": closed_loop(vehicle, config),
+    }
+
+
+def closed_loop(vehicle, config) -> dict:
+    """Wall time of a 20 s helix: 1 kHz physics, 100 Hz MPC, Kalman filter, in process."""
+    helix = Helix([0.0, 0.0, -1.0])
+    initial = np.zeros(12)
+    initial[:3] = helix.start_ned
+    result = fly(
+        vehicle,
+        Plant(vehicle, state=initial),
+        config.build_controller(vehicle),
+        config.build_estimator(vehicle, initial),
+        helix,
+        20.0,
+        config.dt_s,
+    )
+    return {"simulated_s": 20.0, "wall_s": result.wall_s, "real_time_factor": 20.0 / result.wall_s}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="print JSON (the only output form)")
+    parser.add_argument("--quick", action="store_true", help="fewer ticks")
+    args = parser.parse_args()
+    print(json.dumps(bench(args.quick), indent=2 if args.json else None))
+
+
+if __name__ == "__main__":
+    main()
