@@ -102,63 +102,57 @@ def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConf
             metrics_options=after_first_period,
         )
     if name == "noise":
-        noisy = replace(
-            base,
-            noise=NoiseLevels(position_m=0.02, attitude_rad=math.radians(0.5)),
-            measured=MEASURED_POSE,
+        # the filter is told the sensors' noise, and estimates the force more slowly to match
+        sensed = NoiseLevels(
+            position_m=0.02, attitude_rad=math.radians(0.5), force_walk_n_per_sqrt_s=0.1
         )
-        sensors = SensorNoise(
-            sigma_position_m=0.02, sigma_attitude_rad=math.radians(0.5), seed=seed
-        )
+        noisy = replace(base, noise=sensed, measured=MEASURED_POSE)
         return [
             Run(
                 c,
                 replace(noisy, controller=c),
                 hover,
                 20.0,
-                sensors=sensors,
+                # a new generator per run: MPC and LQR see the same noise sequence
+                sensors=SensorNoise(
+                    sigma_position_m=0.02, sigma_attitude_rad=math.radians(0.5), seed=seed
+                ),
                 metrics_options={"rmse_after_s": 2.0},
             )
             for c in ("mpc", "lqr")
         ]
     if name == "wind":
         # the wind arrives over WIND_RISE_S, then blows steadily; turbulence of MIL-F-8785C's
-        # "light" intensity (W20 = 15 kt) on top of it in the last run
+        # "light" intensity (W20 = 15 kt) on top of it in the last runs
         steady = ConstantWind((WIND_50_KMH_MPS, 0.0, 0.0), rise_s=WIND_RISE_S)
-        light = DrydenTurbulence(
-            WIND_50_KMH_MPS, 2.0, sigma_scale=LIGHT_W20_MPS / WIND_50_KMH_MPS, seed=seed
-        )
-        options = {"rmse_after_s": 10.0}
+
+        def turbulent():
+            """Steady wind plus a fresh turbulence generator (it keeps state: one per run)."""
+            light = DrydenTurbulence(
+                WIND_50_KMH_MPS, 2.0, sigma_scale=LIGHT_W20_MPS / WIND_50_KMH_MPS, seed=seed
+            )
+            return CompositeWind(steady, light)
+
+        # holding against 50 km/h takes 41.5 deg of tilt: with a 45 deg limit the gusts win
+        wide = replace(base, tilt_max_deg=DRYDEN_WIDE_TILT_DEG)
         runs = [
-            ("mpc", "mpc", "kalman", steady),
-            ("mpc_plain", "mpc", "none", steady),
-            ("lqr", "lqr", "kalman", steady),
-            ("mpc_dryden", "mpc", "kalman", CompositeWind(steady, light)),
+            ("mpc", "mpc", "kalman", base, steady),
+            ("mpc_plain", "mpc", "none", base, steady),
+            ("lqr", "lqr", "kalman", base, steady),
+            ("mpc_dryden", "mpc", "kalman", base, turbulent()),
+            ("mpc_dryden_tilt55", "mpc", "kalman", wide, turbulent()),
         ]
-        flights = [
+        return [
             Run(
                 label,
-                replace(base, controller=c, estimator=e),
+                replace(config, controller=c, estimator=e),
                 hover,
                 20.0,
-                wind=w,
-                metrics_options=options,
+                wind=wind,
+                metrics_options={"rmse_after_s": 10.0},
             )
-            for label, c, e, w in runs
+            for label, c, e, config, wind in runs
         ]
-        # holding against 50 km/h takes 41.5 deg of tilt: with a 45 deg limit the gusts win
-        wide = replace(base, controller="mpc", tilt_max_deg=DRYDEN_WIDE_TILT_DEG)
-        flights.append(
-            Run(
-                "mpc_dryden_tilt55",
-                wide,
-                hover,
-                20.0,
-                wind=CompositeWind(steady, light),
-                metrics_options=options,
-            )
-        )
-        return flights
     if name == "mismatch":
         heavy = vehicle.scaled(mass_scale=1.2, inertia_scale=1.3)
         step = step_trajectory(vehicle, base)
