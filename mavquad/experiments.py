@@ -24,7 +24,7 @@ from mavquad.metrics import flight_metrics, steady_state_error_m
 from mavquad.plots import plot_flight, plot_openloop
 from mavquad.reference import fastest_feasible_duration
 from mavquad.simulate import fly
-from mavquad.trajectories import Helix, Hover, SCurveProfile, SmoothMove
+from mavquad.trajectories import Helix, Hover, SCurveProfile, SmoothMove, TrajectorySample
 from mavquad.vehicle import Vehicle, load_vehicle
 from sitl.physics import Plant
 from sitl.sensors import SensorNoise
@@ -44,6 +44,23 @@ WIND_RISE_S = 3.0
 LIGHT_W20_MPS = 15 * 0.514444  # MIL-F-8785C light turbulence: 15 knots at 20 ft
 DRYDEN_WIDE_TILT_DEG = 55.0
 HELIX_PERIOD_S = 8.0
+RAW_STEP_AT_S = 0.5
+
+
+class SetpointStep:
+    """The paper's own step: the set-point jumps from `start` to `end` at `at_s`, with no
+    feed-forward, so the controller alone decides how to get there (and what to violate)."""
+
+    def __init__(self, start_ned, end_ned, at_s: float):
+        self.start_ned = np.asarray(start_ned, dtype=float)
+        self.end_ned = np.asarray(end_ned, dtype=float)
+        self.at_s = at_s
+
+    def sample(self, t) -> TrajectorySample:
+        t = np.asarray(t, dtype=float)
+        sample = Hover(self.start_ned).sample(t)
+        sample.pos[t >= self.at_s] = self.end_ned
+        return sample
 
 
 @dataclass
@@ -86,11 +103,27 @@ def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConf
         return [Run("openloop", feed_forward, hover, 4.0, initial_offset=((3, math.radians(0.5)),))]
     if name == "step":
         # the paper starts at rest at its origin in the air: the ground is 5 m below
-        step = step_trajectory(vehicle, base)
         options = {"step_axes": ("x", "y", "z")}
-        return _both(
-            base, trajectory=step, duration_s=5.0, ground_z_ned_m=5.0, metrics_options=options
+        shaped = _both(
+            base,
+            trajectory=step_trajectory(vehicle, base),
+            duration_s=5.0,
+            ground_z_ned_m=5.0,
+            metrics_options=options,
         )
+        raw = SetpointStep(np.zeros(3), paper_to_ned(STEP_TARGET_PAPER), RAW_STEP_AT_S)
+        unshaped = [
+            Run(
+                f"{c}_raw",
+                replace(base, controller=c),
+                raw,
+                5.0 + RAW_STEP_AT_S,
+                ground_z_ned_m=5.0,
+                metrics_options=options,
+            )
+            for c in ("mpc", "lqr")
+        ]
+        return shaped + unshaped
     if name == "line":
         line = SmoothMove(paper_to_ned((0, 1, 3)), paper_to_ned((2, 2, 5)), 4.0, t_start_s=1.0)
         return _both(base, trajectory=line, duration_s=8.0)

@@ -79,12 +79,13 @@ class Mixer:
         """
         thrusts = self.inverse @ wrench
         if self._fits(thrusts):
-            return thrusts, False
+            return np.clip(thrusts, self.thrust_min_n, self.thrust_max_n), False
         without_yaw = self.inverse @ np.array([wrench[0], wrench[1], wrench[2], 0.0])
         return np.clip(without_yaw, self.thrust_min_n, self.thrust_max_n), True
 
     def _fits(self, thrusts: np.ndarray) -> bool:
-        eps = 1e-9
+        """Within limits up to 0.1 % of full thrust: a QP solved to tolerance counts as inside."""
+        eps = 1e-3 * self.thrust_max_n
         return bool(
             np.all(thrusts >= self.thrust_min_n - eps)
             and np.all(thrusts <= self.thrust_max_n + eps)

@@ -41,18 +41,20 @@ def _get(results: dict, experiment: str, run: str, *keys):
     return value
 
 
+def _worst_step(run: dict) -> str:
+    steps = (run.get("step") or {}).values()
+    if not steps or any(v is None for s in steps for v in s.values()):
+        return "n/a"
+    return (
+        f"{max(s['rise_s'] for s in steps):.2f} s / {max(s['settle_s'] for s in steps):.2f} s"
+        f" / {max(s['overshoot_pct'] for s in steps):.1f} %"
+    )
+
+
 def table_iii(results: dict) -> str:
     """The paper's qualitative MPC-vs-LQR comparison, measured."""
     rows = [
-        ("Handling constraints", "step: max tilt, deg (limit 45)", "step", ("max_tilt_deg",), 1, 1),
-        (
-            "Handling constraints",
-            "step: ticks with a rotor at its limit",
-            "step",
-            ("motor_saturation_ticks",),
-            1,
-            0,
-        ),
+        ("Handling constraints", "shaped step: max tilt, deg", "step", ("max_tilt_deg",), 1, 1),
         (
             "Trajectory tracking",
             "helix r = 1 m, T = 8 s: RMSE after 1st period, mm",
@@ -80,6 +82,22 @@ def table_iii(results: dict) -> str:
         ),
     ]
     lines = ["| feature (paper Table III) | measured | MPC | LQR |", "|---|---|---|---|"]
+    raw = [(_get(results, "step", f"{c}_raw") or {}) for c in ("mpc", "lqr")]
+    lines.append(
+        "| Handling constraints | the paper's raw set-point step: max tilt, deg (limit 45) | "
+        + " | ".join(_fmt(r.get("max_tilt_deg"), 1, 1) for r in raw)
+        + " |"
+    )
+    lines.append(
+        "| Handling constraints | raw step: ticks with a rotor at its limit | "
+        + " | ".join(str(r.get("motor_saturation_ticks", "n/a")) for r in raw)
+        + " |"
+    )
+    lines.append(
+        "| Handling constraints | raw step: worst-axis rise / settle / overshoot | "
+        + " | ".join(_worst_step(r) for r in raw)
+        + " |"
+    )
     for feature, what, experiment, keys, scale, digits in rows:
         cells = [_fmt(_get(results, experiment, c, *keys), scale, digits) for c in ("mpc", "lqr")]
         lines.append(f"| {feature} | {what} | {cells[0]} | {cells[1]} |")

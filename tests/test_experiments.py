@@ -86,7 +86,7 @@ def test_cli_writes_step_results(tmp_path):
     )
     assert done.returncode == 0, done.stderr
     metrics = json.loads((tmp_path / "step" / "metrics.json").read_text())
-    assert set(metrics["runs"]) == {"lqr"}
+    assert set(metrics["runs"]) == {"lqr", "lqr_raw"}
     assert (tmp_path / "step" / "path3d.png").exists()
 
 

@@ -12,6 +12,8 @@ What is timed:
   mavquad's on every tick, as a share of each wrench axis's full scale (rotor thrust, torque);
   each runs its whole sequence on its own, so neither pays for the other's cache misses;
 - a 20 s in-process flight (1 kHz physics, 100 Hz MPC): wall-clock time.
+Each solver replays the sequence `--repeats` times and the replay with the lowest median is
+reported (the one least disturbed by whatever else the machine runs).
 """
 
 from __future__ import annotations
@@ -99,7 +101,7 @@ class CvxpyMPC:
         assert self.problem.is_dpp()
 
     def command(self, x, ref_state, ref_wrench, ref_wrench_rate):
-        """First input (commanded wrench) of the cvxpy solution for this tick."""
+        """The commanded wrench (first input) of the cvxpy solution for this tick."""
         mpc, n, nu = self.mpc, self.mpc.horizon, 4
         x_ref, u_ref = model_reference(
             mpc.model, mpc.tau_m_s, ref_state, ref_wrench, ref_wrench_rate
@@ -133,43 +135,57 @@ def percentiles_ms(samples_s) -> dict:
     }
 
 
-def bench(quick: bool) -> dict:
+def replay(make_controller, ticks):
+    """Run a fresh controller over the recorded ticks; (seconds per tick, outputs)."""
+    controller = make_controller()
+    seconds, outputs = [], []
+    for x, *window in ticks:
+        started = time.perf_counter()
+        outputs.append(controller.command(x, *window))
+        seconds.append(time.perf_counter() - started)
+    return seconds, outputs
+
+
+def best_of(repeats, make_controller, ticks):
+    """The replay with the lowest median of `repeats`: the run least disturbed by the machine."""
+    return min(
+        (replay(make_controller, ticks) for _ in range(repeats)), key=lambda run: np.median(run[0])
+    )
+
+
+def bench(quick: bool, repeats: int) -> dict:
     vehicle = load_vehicle()
     config = ControllerConfig(controller="mpc", horizon=20)
     ticks = record_ticks(vehicle, config, max_ticks=600 if quick else None)
-    ours = config.build_controller(vehicle)
-    twin = config.build_controller(vehicle)  # supplies bounds for cvxpy, its own warm state
-    cvx = CvxpyMPC(twin)
-    # each solver runs its whole sequence alone, so neither pays for the other's cache misses
-    ours_s, outputs = [], []
-    for x, *window in ticks:
-        started = time.perf_counter()
-        outputs.append(ours.command(x, *window))
-        ours_s.append(time.perf_counter() - started)
-    cvx_s, diffs = [], []
-    scale = np.concatenate([[ours.mixer.thrust_max_n], ours.mixer.torque_scale_nm])
-    for (x, *window), out in zip(ticks, outputs, strict=True):
-        started = time.perf_counter()
-        wrench = cvx.command(x, *window)
-        cvx_s.append(time.perf_counter() - started)
-        if not out.fallback:
-            diffs.append(np.max(np.abs(wrench - out.wrench) / scale))
-    fallbacks = sum(out.fallback for out in outputs)
-    mpc = percentiles_ms(ours_s)
-    cvxpy = percentiles_ms(cvx_s)
+    # each solver replays the whole sequence on its own, so neither pays for the other's
+    # cache misses; the cvxpy twin takes its bounds from an MPC of its own
+    ours_s, outputs = best_of(repeats, lambda: config.build_controller(vehicle), ticks)
+    cvx_s, cvx_wrenches = best_of(
+        repeats, lambda: CvxpyMPC(config.build_controller(vehicle)), ticks
+    )
+    probe = config.build_controller(vehicle)
+    mixer = probe.mixer
+    scale = np.concatenate([[4 * mixer.thrust_max_n], mixer.torque_scale_nm])
+    diffs = [
+        np.max(np.abs(w - out.wrench) / scale)
+        for w, out in zip(cvx_wrenches, outputs, strict=True)
+        if not out.fallback
+    ]
+    mpc, cvxpy = percentiles_ms(ours_s), percentiles_ms(cvx_s)
     return {
         "horizon": 20,
-        "state_dim": ours.model.nx,
+        "state_dim": probe.model.nx,
         "qp": {
-            "variables": int(ours.cost_matrix.shape[0]),
-            "constraints": int(ours.constraint_matrix.shape[0]),
+            "variables": int(probe.cost_matrix.shape[0]),
+            "constraints": int(probe.constraint_matrix.shape[0]),
         },
+        "repeats": repeats,
         "mpc_tick_ms": mpc,
         "cvxpy_tick_ms": cvxpy,
         "speedup_median": cvxpy["median"] / mpc["median"],
         "solution_max_difference_of_full_scale": float(np.max(diffs)) if diffs else None,
         "solution_p99_difference_of_full_scale": float(np.percentile(diffs, 99)) if diffs else None,
-        "fallback_ticks": int(fallbacks),
+        "fallback_ticks": int(sum(out.fallback for out in outputs)),
         "closed_loop_20s": closed_loop(vehicle, config),
     }
 
@@ -194,9 +210,11 @@ def closed_loop(vehicle, config) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print JSON (the only output form)")
-    parser.add_argument("--quick", action="store_true", help="fewer ticks")
+    parser.add_argument("--quick", action="store_true", help="fewer ticks, one repeat")
+    parser.add_argument("--repeats", type=int, default=3, help="replays per solver, best kept")
     args = parser.parse_args()
-    print(json.dumps(bench(args.quick), indent=2 if args.json else None))
+    result = bench(args.quick, 1 if args.quick else args.repeats)
+    print(json.dumps(result, indent=2 if args.json else None))
 
 
 if __name__ == "__main__":
