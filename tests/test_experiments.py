@@ -31,6 +31,14 @@ def test_step_beats_the_paper_within_limits():
     assert m["fallback_ticks"] == 0
 
 
+def test_raw_step_mpc_keeps_the_limits_the_lqr_breaks():
+    """The paper's unshaped set-point step: only the MPC plans within tilt and rotor limits."""
+    _, mpc = _run("step", "mpc_raw")
+    _, lqr = _run("step", "lqr_raw")
+    assert mpc["max_tilt_deg"] <= 45.0 and mpc["motor_saturation_ticks"] == 0
+    assert lqr["max_tilt_deg"] > 45.0 and lqr["motor_saturation_ticks"] > 0
+
+
 def test_helix_tracks_within_a_centimetre():
     _, m = _run("spiral", "mpc")
     assert m["rmse_m"] <= 0.01
