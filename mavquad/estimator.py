@@ -10,6 +10,7 @@ Kalman gain of the hover model, so a tick costs one short integration and one sm
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,26 +40,6 @@ class NoiseLevels:
         ).clip(min=1e-4)
 
 
-class OpenLoopLag:
-    """No estimation: the measurement is the state, d = 0; rotor-lag states run open loop."""
-
-    def __init__(self, model: DiscreteModel, initial_wrench):
-        self.model = model
-        self.x = np.zeros(model.nx)
-        self.x[NX:] = initial_wrench if model.motor_lag else []
-        self.force_ned = np.zeros(3)
-
-    def update(self, measurement: np.ndarray | None, wrench_command: np.ndarray):
-        """(state estimate, force estimate) after a measurement (None: none arrived this tick,
-        keep the last), given last tick's command."""
-        if self.model.motor_lag:
-            lag = slice(NX, self.model.nx)
-            self.x[lag] = self.model.a[lag, lag] @ self.x[lag] + self.model.b[lag] @ wrench_command
-        if measurement is not None:
-            self.x[:NX] = measurement
-        return self.x, self.force_ned
-
-
 def _rk4(x, wrench, force, dt, mass, inertia):
     k1 = np.array(derivative(x, wrench, force, mass, inertia))
     k2 = np.array(derivative(x + 0.5 * dt * k1, wrench, force, mass, inertia))
@@ -67,7 +48,50 @@ def _rk4(x, wrench, force, dt, mass, inertia):
     return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-class KalmanEstimator:
+class _Propagator:
+    """One control period of the nonlinear model, with the rotor lag when the model has it."""
+
+    def __init__(self, vehicle: Vehicle, model: DiscreteModel):
+        self.model = model
+        self.mass_kg = vehicle.mass_kg
+        self.inertia = vehicle.inertia_kg_m2
+        self._lag = slice(NX, model.nx)
+
+    def predict(self, x: np.ndarray, force_ned: np.ndarray, wrench_command) -> np.ndarray:
+        """The model state one period on under a held command and a constant force."""
+        model, lag = self.model, self._lag
+        x = x.copy()
+        if model.motor_lag:
+            delivered = x[lag].copy()
+            x[lag] = model.a[lag, lag] @ delivered + model.b[lag] @ wrench_command
+            delivered = 0.5 * (delivered + x[lag])
+        else:
+            delivered = wrench_command
+        x[:NX] = _rk4(x[:NX], delivered, force_ned, model.dt_s, self.mass_kg, self.inertia)
+        return x
+
+
+class OpenLoopLag(_Propagator):
+    """No estimation: the measurement is the state, d = 0; rotor-lag states run open loop."""
+
+    def __init__(self, vehicle: Vehicle, model: DiscreteModel, initial_wrench):
+        super().__init__(vehicle, model)
+        self.x = np.zeros(model.nx)
+        self.x[NX:] = initial_wrench if model.motor_lag else []
+        self.force_ned = np.zeros(3)
+
+    def update(self, measurement: np.ndarray | None, wrench_command: np.ndarray):
+        """(state estimate, force estimate) after a measurement (None: none arrived this tick,
+        keep the last), given last tick's command."""
+        if self.model.motor_lag:
+            lag = self._lag
+            self.x[lag] = self.model.a[lag, lag] @ self.x[lag] + self.model.b[lag] @ wrench_command
+        if measurement is not None:
+            self.x[:NX] = measurement
+        return self.x, self.force_ned
+
+
+class KalmanEstimator(_Propagator):
     """Constant-gain extended Kalman filter over (model state, external NED force)."""
 
     def __init__(
@@ -79,12 +103,10 @@ class KalmanEstimator:
         initial_state=None,
         initial_wrench=None,
     ):
+        super().__init__(vehicle, model)
         nx = model.nx
         n = nx + 3
-        self.model = model
         self.nx = nx
-        self.mass_kg = vehicle.mass_kg
-        self.inertia = vehicle.inertia_kg_m2
         f = np.block([[model.a, model.e], [np.zeros((3, nx)), np.eye(3)]])
         self.measured = np.array(measured)
         self.c = np.eye(n)[self.measured]
@@ -101,25 +123,38 @@ class KalmanEstimator:
             self.z[:NX] = initial_state
         if model.motor_lag:
             self.z[NX:nx] = initial_wrench
-        self._lag = slice(NX, nx)
 
     def update(self, measurement: np.ndarray | None, wrench_command: np.ndarray):
         """Predict over one period with last tick's command, correct with this measurement
-        (None: none arrived this tick, predict only)."""
-        z, model = self.z, self.model
-        force = z[self.nx :]
-        if model.motor_lag:
-            lag = self._lag
-            delivered = z[lag].copy()
-            z[lag] = model.a[lag, lag] @ delivered + model.b[lag] @ wrench_command
-            delivered = 0.5 * (delivered + z[lag])
-        else:
-            delivered = wrench_command
-        z[:NX] = _rk4(z[:NX], delivered, force, model.dt_s, self.mass_kg, self.inertia)
-        if measurement is None:
-            return z[: self.nx], z[self.nx :]
-        innovation = measurement[self.measured] - self.c @ z
-        if self.yaw_row is not None:
-            innovation[self.yaw_row] = (innovation[self.yaw_row] + np.pi) % (2 * np.pi) - np.pi
-        self.z = z + self.gain @ innovation
-        return self.z[: self.nx], self.z[self.nx :]
+        (None: none arrived this tick, predict only); returns (x̂, d̂)."""
+        nx = self.nx
+        z = np.concatenate([self.predict(self.z[:nx], self.z[nx:], wrench_command), self.z[nx:]])
+        if measurement is not None:
+            innovation = measurement[self.measured] - self.c @ z
+            if self.yaw_row is not None:
+                innovation[self.yaw_row] = (innovation[self.yaw_row] + np.pi) % (2 * np.pi) - np.pi
+            z = z + self.gain @ innovation
+        self.z = z
+        return z[:nx], z[nx:]
+
+
+class DelayCompensator:
+    """Runs an estimator at the time its measurements were taken and predicts the estimate
+    forward over the measured delay with the commands sent since (mav_control_rw #35).
+
+    At tick k the measurement describes tick k - d: the estimator is updated with the command
+    that acted then, and its estimate is carried over the last d commands to tick k.
+    """
+
+    def __init__(self, estimator, max_delay_ticks: int = 100):
+        self.estimator = estimator
+        self._commands = deque(maxlen=max_delay_ticks + 1)
+
+    def update(self, measurement, wrench_command, delay_ticks: int = 0):
+        """(x̂, d̂) now, from a measurement `delay_ticks` periods old."""
+        self._commands.append(np.asarray(wrench_command, dtype=float))
+        delay = max(0, min(int(delay_ticks), len(self._commands) - 1))
+        x, force = self.estimator.update(measurement, self._commands[-1 - delay])
+        for k in range(len(self._commands) - delay, len(self._commands)):
+            x = self.estimator.predict(x, force, self._commands[k])
+        return x, force

@@ -8,10 +8,12 @@ the rotors, and let the physics run for one control period at its own step.
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
+from mavquad.estimator import DelayCompensator
 from mavquad.flightlog import LOG_COLUMNS
 from mavquad.reference import flat_reference
 from mavquad.vehicle import Vehicle
@@ -36,8 +38,14 @@ def fly(
     control_dt_s: float = 0.01,
     sensors=None,
     yaw_return_s: float | None = 2.0,
+    measurement_delay_ticks: int = 0,
+    compensate_delay: bool = True,
 ) -> FlightResult:
-    """Fly `trajectory` for duration_s with `controller` against `plant`; returns the log."""
+    """Fly `trajectory` for duration_s with `controller` against `plant`; returns the log.
+
+    measurement_delay_ticks: telemetry reaches the controller that many periods late; with
+    compensate_delay the estimate is predicted forward over it (`DelayCompensator`).
+    """
     ticks = int(round(duration_s / control_dt_s))
     horizon = getattr(controller, "horizon", 0)
     t_grid = np.arange(ticks + horizon + 1) * control_dt_s
@@ -45,11 +53,15 @@ def fly(
     rows = np.zeros((ticks, len(LOG_COLUMNS)))
     wrench_command = plant.wrench()
     thrust_max = vehicle.motor_thrust_max_n
+    in_flight = deque()  # measurements on their way to the controller
+    compensator = DelayCompensator(estimator)
+    assumed_delay = measurement_delay_ticks if compensate_delay else 0
     started = time.perf_counter()
     for k in range(ticks):
         truth = plant.state
-        measurement = truth if sensors is None else sensors.measure(truth)
-        x_hat, force_hat = estimator.update(measurement, wrench_command)
+        in_flight.append(truth if sensors is None else sensors.measure(truth))
+        measurement = in_flight.popleft() if len(in_flight) > measurement_delay_ticks else None
+        x_hat, force_hat = compensator.update(measurement, wrench_command, assumed_delay)
         ref_state, ref_wrench, ref_rate = reference.window(k, horizon + 1, force_hat)
         out = controller.command(x_hat, ref_state, ref_wrench, ref_rate)
         plant.command_rotor_thrusts(out.rotor_thrusts_n)

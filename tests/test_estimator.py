@@ -1,0 +1,41 @@
+"""The Kalman filter finds a constant external force; delay compensation restores tracking."""
+
+import numpy as np
+import pytest
+
+from mavquad.config import ControllerConfig
+from mavquad.metrics import flight_metrics
+from mavquad.simulate import fly
+from mavquad.trajectories import Helix, Hover
+from mavquad.vehicle import load_vehicle
+from sitl.physics import Plant
+from sitl.wind import ConstantWind
+
+VEHICLE = load_vehicle()
+CONFIG = ControllerConfig()
+
+
+def _fly(trajectory, seconds, config=CONFIG, **options):
+    x0 = np.zeros(12)
+    x0[:3] = trajectory.start_ned
+    plant = Plant(VEHICLE, options.pop("wind", None), state=x0)
+    return fly(VEHICLE, plant, config.build_controller(VEHICLE),
+               config.build_estimator(VEHICLE, x0), trajectory, seconds, config.dt_s, **options)
+
+
+def test_force_estimate_converges_to_the_drag():
+    wind_mps = 8.0
+    result = _fly(Hover([0, 0, -2.0]), 10.0, wind=ConstantWind((wind_mps, 0, 0), rise_s=1.0))
+    drag_n = VEHICLE.drag_factor_kg_per_m * wind_mps**2
+    assert result.log["force_x_hat"][-1] == pytest.approx(drag_n, rel=0.02)
+    assert abs(result.log["force_y_hat"][-1]) < 0.02 * drag_n
+
+
+def test_delay_compensation_restores_tracking():
+    helix = Helix([0, 0, -1.0])
+    metrics = {}
+    for label, delay, compensate in (("clean", 0, True), ("late", 3, False), ("fixed", 3, True)):
+        log = _fly(helix, 16.0, measurement_delay_ticks=delay, compensate_delay=compensate).log
+        metrics[label] = flight_metrics(log, rmse_after_s=8.0)["rmse_m"]
+    assert metrics["late"] > 5 * metrics["clean"]
+    assert metrics["fixed"] < 2 * metrics["clean"]
