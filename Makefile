@@ -1,5 +1,6 @@
-# mavquad: `make demo` flies the built-in SITL, `make test` runs lint and the test suite.
-# Both create the virtual environment in .venv and install the package into it first.
+# mavquad: `make demo` flies the built-in SITL over MAVLink, `make test` runs lint and the tests,
+# `make experiments` reproduces the paper's experiments in process, `make bench` times the MPC.
+# Each creates the virtual environment in .venv and installs the package into it first.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -14,7 +15,7 @@ $(BIN)/.installed: pyproject.toml
 	touch $@
 
 demo: $(BIN)/.installed
-	$(BIN)/mavquad experiment all --out $(OUT)
+	$(BIN)/python tools/demo.py --out $(OUT)/demo
 
 experiments: $(BIN)/.installed
 	$(BIN)/mavquad experiment all --out $(OUT)
