@@ -116,8 +116,13 @@ class MavLink:
         signing_key: bytes | None = None,
         accept_unsigned: Callable[[int], bool] | None = None,
         source_port: int | None = None,
+        answer_senders: bool = False,
     ) -> MavLink:
-        """Open the endpoint named by url; raise LinkError if it cannot be used."""
+        """Open the endpoint named by url; raise LinkError if it cannot be used.
+
+        A udpout with answer_senders=True also replies to the last sender of a good message
+        (as PX4 SITL's links do), not only to its fixed target.
+        """
         endpoint = parse_url(url)
         if not 1 <= source_system <= 255 or not 0 <= source_component <= 255:
             raise LinkError("source_system must be 1..255 and source_component 0..255")
@@ -128,7 +133,9 @@ class MavLink:
         link = cls(source_system, source_component)
         if signing_key is not None:
             link._setup_signing(bytes(signing_key), accept_unsigned)
-        link._transport = await open_transport(endpoint, link._feed, link.stats, source_port)
+        link._transport = await open_transport(
+            endpoint, link._feed, link.stats, source_port, answer_senders
+        )
         if tlog_path is not None:
             try:
                 link._tlog = open(tlog_path, "ab")  # noqa: SIM115 - closed in close()

@@ -101,13 +101,20 @@ class Transport:
 
 
 class UdpTransport(Transport, asyncio.DatagramProtocol):
-    """udpin: reply to the last good sender; udpout: send to a fixed target."""
+    """udpin: reply to the last good sender; udpout: send to a fixed target.
+
+    A udpout that answers senders (as PX4 SITL's links) also sends to the last good sender
+    when that is someone other than the target.
+    """
 
     udp: asyncio.DatagramTransport
 
-    def __init__(self, feed: Feed, stats: LinkStats, target: tuple | None) -> None:
+    def __init__(
+        self, feed: Feed, stats: LinkStats, target: tuple | None, answer_senders: bool = False
+    ) -> None:
         super().__init__(feed, stats)
         self.target = target
+        self.answer_senders = answer_senders
 
     def datagram_received(self, data: bytes, addr: tuple) -> None:
         self.feed(bytearray(), data, addr, True)
@@ -123,6 +130,8 @@ class UdpTransport(Transport, asyncio.DatagramProtocol):
         if self._busy(self.udp):
             return False
         self.udp.sendto(packet, addr)
+        if self.answer_senders and reply_to is not None and reply_to != addr:
+            self.udp.sendto(packet, reply_to)
         return True
 
     async def close(self) -> None:
@@ -228,9 +237,16 @@ class StreamTransport(Transport):
 
 
 async def open_transport(
-    ep: Endpoint, feed: Feed, stats: LinkStats, source_port: int | None
+    ep: Endpoint,
+    feed: Feed,
+    stats: LinkStats,
+    source_port: int | None,
+    answer_senders: bool = False,
 ) -> UdpTransport | StreamTransport:
-    """Bind, listen, open or start connecting to ep; raise LinkError if that cannot work."""
+    """Bind, listen, open or start connecting to ep; raise LinkError if that cannot work.
+
+    answer_senders makes a udpout also reply to whoever sends to it (ignored by other kinds).
+    """
     loop = asyncio.get_running_loop()
     if ep.kind in ("udpin", "udpout"):
         local, target = (ep.host, ep.port), None
@@ -242,7 +258,7 @@ async def open_transport(
                 raise _os_error("resolve", ep.host, exc) from None
             target = infos[0][4]
             local = ("::" if family == socket.AF_INET6 else "0.0.0.0", source_port or 0)
-        udp = UdpTransport(feed, stats, target)
+        udp = UdpTransport(feed, stats, target, answer_senders)
         try:
             udp.udp, _ = await loop.create_datagram_endpoint(lambda: udp, local_addr=local)
         except OSError as exc:

@@ -63,6 +63,10 @@ class Plant:
             min(hi, max(lo, math.sqrt(max(0.0, float(f)) / k))) for f in thrusts_n
         ]
 
+    def stop_rotors(self) -> None:
+        """Command every rotor to standstill: disarmed, below the idle speed of armed motors."""
+        self.rotor_speed_command_radps = [0.0] * 4
+
     def wrench(self, rotor_speed_radps=None) -> list[float]:
         """Body wrench (T, τx, τy, τz) the rotors make at the given (default: current) speeds."""
         w = self.rotor_speed_radps if rotor_speed_radps is None else rotor_speed_radps

@@ -1,0 +1,117 @@
+"""Autopilot profiles: how each one names its flight modes on the wire and what it accepts.
+
+The SITL has one set of flight modes (`Mode`); a profile maps them to HEARTBEAT custom_mode
+and back from MAV_CMD_DO_SET_MODE, as docs/PROTOCOL.md fixes them.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+
+class Mode(enum.Enum):
+    """What flies the vehicle: nothing (idle), the external stream, or the autopilot itself."""
+
+    IDLE = "idle"  # generic STANDBY, px4 POSCTL (holds position if airborne)
+    EXTERNAL = "external"  # generic EXTERNAL, px4 OFFBOARD
+    HOLD = "hold"  # generic HOLD, px4 AUTO.LOITER
+    LAND = "land"  # generic LAND, px4 AUTO.LAND
+    TAKEOFF = "takeoff"  # generic TAKEOFF, px4 AUTO.TAKEOFF
+
+
+def _px4(main_mode: int, sub_mode: int = 0) -> int:
+    """PX4's custom_mode: main_mode << 16 | sub_mode << 24."""
+    return main_mode << 16 | sub_mode << 24
+
+
+def _px4_requested(param2: float, param3: float) -> int:
+    """custom_mode a PX4 DO_SET_MODE asks for (POSCTL and OFFBOARD ignore the sub-mode)."""
+    main_mode = int(param2)
+    return _px4(main_mode) if main_mode in (3, 6) else _px4(main_mode, int(param3))
+
+
+_CAPABILITIES = (
+    mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+)
+
+
+@dataclass(frozen=True)
+class Profile:
+    """One autopilot personality of the SITL."""
+
+    name: str
+    autopilot: int  # HEARTBEAT autopilot (MAV_AUTOPILOT_*)
+    setpoint_message: str  # the setpoint it flies on in EXTERNAL
+    capabilities: int  # AUTOPILOT_VERSION capabilities
+    custom_modes: dict[Mode, int]
+    mode_names: dict[Mode, str]
+    setpoints_take_over: bool  # generic: setpoints enter EXTERNAL by themselves when armed
+    idle_holds_in_air: bool  # px4: POSCTL without sticks holds position
+    requested_custom_mode: Callable[[float, float], int]  # DO_SET_MODE param2, param3 ->
+    takeoff_param7_amsl: bool  # NAV_TAKEOFF param7: AMSL (PX4) or above home (as ArduPilot)
+
+    def custom_mode(self, mode: Mode) -> int:
+        return self.custom_modes[mode]
+
+    def mode_from_command(self, param2: float, param3: float) -> Mode | None:
+        """The Mode a DO_SET_MODE (param1 with CUSTOM_MODE_ENABLED) asks for, None if unknown."""
+        if not (math.isfinite(param2) and math.isfinite(param3)):
+            return None
+        wanted = self.requested_custom_mode(param2, param3)
+        for mode, value in self.custom_modes.items():
+            if value == wanted:
+                return mode
+        return None
+
+
+GENERIC = Profile(
+    name="generic",
+    autopilot=mavlink2.MAV_AUTOPILOT_GENERIC,
+    setpoint_message="SET_ACTUATOR_CONTROL_TARGET",
+    # bit 1024 was MAV_PROTOCOL_CAPABILITY_SET_ACTUATOR_TARGET before it was retired
+    capabilities=_CAPABILITIES | mavlink2.MAV_PROTOCOL_CAPABILITY_RESERVED3,
+    custom_modes={Mode.IDLE: 0, Mode.EXTERNAL: 1, Mode.HOLD: 2, Mode.LAND: 3, Mode.TAKEOFF: 4},
+    mode_names={
+        Mode.IDLE: "STANDBY",
+        Mode.EXTERNAL: "EXTERNAL",
+        Mode.HOLD: "HOLD",
+        Mode.LAND: "LAND",
+        Mode.TAKEOFF: "TAKEOFF",
+    },
+    setpoints_take_over=True,
+    idle_holds_in_air=False,
+    requested_custom_mode=lambda param2, _param3: int(param2),
+    takeoff_param7_amsl=False,  # MAVSDK sends the height above home to non-PX4 autopilots
+)
+
+PX4 = Profile(
+    name="px4",
+    autopilot=mavlink2.MAV_AUTOPILOT_PX4,
+    setpoint_message="SET_ATTITUDE_TARGET",
+    capabilities=_CAPABILITIES | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET,
+    custom_modes={
+        Mode.IDLE: _px4(3),
+        Mode.EXTERNAL: _px4(6),
+        Mode.HOLD: _px4(4, 3),
+        Mode.LAND: _px4(4, 6),
+        Mode.TAKEOFF: _px4(4, 2),
+    },
+    mode_names={
+        Mode.IDLE: "Position",
+        Mode.EXTERNAL: "Offboard",
+        Mode.HOLD: "Hold",
+        Mode.LAND: "Land",
+        Mode.TAKEOFF: "Takeoff",
+    },
+    setpoints_take_over=False,
+    idle_holds_in_air=True,
+    requested_custom_mode=_px4_requested,
+    takeoff_param7_amsl=True,
+)
+
+PROFILES = {p.name: p for p in (GENERIC, PX4)}

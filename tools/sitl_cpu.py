@@ -1,0 +1,114 @@
+"""Measure mavquad-sitl's CPU share and telemetry rates in real time, both links drained.
+
+    python tools/sitl_cpu.py [--seconds 20] [--stream-hz 100] [-- extra mavquad-sitl flags]
+
+Starts the SITL with its offboard and gcs links sent to two local sockets, optionally streams
+hover setpoints for the active profile at --stream-hz to the offboard link (arming it first),
+and prints the SITL's CPU time over wall time (of one core, from /proc) and the rate of each
+message per link.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import subprocess
+import sys
+import time
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+HOVER_THRUST = 0.4996  # default vehicle: weight / (4 x rotor max thrust)
+
+
+def _cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as stat:
+        fields = stat.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _bound_socket() -> socket.socket:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.setblocking(False)
+    return sock
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=20.0)
+    parser.add_argument("--stream-hz", type=float, default=0.0, help="0: no setpoints")
+    parser.add_argument("sitl_args", nargs="*", help="extra mavquad-sitl flags (after --)")
+    args = parser.parse_args()
+    offboard, gcs = _bound_socket(), _bound_socket()
+    command = [
+        sys.executable,
+        "-m",
+        "sitl.cli",
+        "--offboard",
+        f"udpout:127.0.0.1:{offboard.getsockname()[1]}",
+        "--offboard-source-port",
+        "0",
+        "--gcs",
+        f"udpout:127.0.0.1:{gcs.getsockname()[1]}",
+        "--gcs-source-port",
+        "0",
+        "--log-level",
+        "warning",
+        *args.sitl_args,
+    ]
+    proc = subprocess.Popen(command)
+    mav = mavlink2.MAVLink(None, 255, 191)
+    px4 = "px4" in args.sitl_args
+    try:
+        time.sleep(2.0)  # imports and first packets
+        sitl_address = offboard.recvfrom(4096)[1]
+
+        def send(msg):
+            offboard.sendto(msg.pack(mav), sitl_address)
+
+        if args.stream_hz > 0:
+            send(mav.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+        counts: dict[tuple[int, str], int] = {}
+        for sock in (offboard, gcs):  # what queued before the window does not count
+            while _drain(sock) is not None:
+                pass
+        cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
+        next_setpoint = wall0
+        while (now := time.monotonic()) < wall0 + args.seconds:
+            if args.stream_hz > 0 and now >= next_setpoint:
+                next_setpoint += 1.0 / args.stream_hz
+                if px4:
+                    q = [1.0, 0.0, 0.0, 0.0]
+                    send(mav.set_attitude_target_encode(0, 1, 1, 0b111, q, 0, 0, 0, HOVER_THRUST))
+                else:
+                    controls = [0.0, 0.0, 0.0, HOVER_THRUST, 0.0, 0.0, 0.0, 0.0]
+                    send(mav.set_actuator_control_target_encode(0, 0, 1, 1, controls))
+            for link, sock in enumerate((offboard, gcs)):
+                while (data := _drain(sock)) is not None:
+                    for msg in mav.parse_buffer(data) or []:
+                        key = (link, msg.get_type())
+                        counts[key] = counts.get(key, 0) + 1
+            time.sleep(0.002)
+        cpu1, wall1 = _cpu_s(proc.pid), time.monotonic()
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    wall = wall1 - wall0
+    print(f"SITL CPU share: {100 * (cpu1 - cpu0) / wall:.1f} % of one core over {wall:.0f} s")
+    for link, name in enumerate(("offboard", "gcs")):
+        rates = {k[1]: round(v / wall, 1) for k, v in sorted(counts.items()) if k[0] == link}
+        print(f"{name} link, messages per second: {rates}")
+    return 0
+
+
+def _drain(sock: socket.socket) -> bytes | None:
+    try:
+        return sock.recv(65536)
+    except BlockingIOError:
+        return None
+
+
+if __name__ == "__main__":
+    sys.exit(main())
