@@ -1,9 +1,477 @@
-"""`mavquad fly`: the offboard controller daemon (being written)."""
+"""`mavquad fly`: fly a MAVLink vehicle offboard with the MPC or LQR controller.
+
+The flow: wait for an autopilot HEARTBEAT (component 1) -> pick the output its autopilot type
+takes (`mavquad.outputs`: which message, which offboard mode, ArduPilot's GUIDED_NOGPS thrust
+semantics) -> ask for ATTITUDE and LOCAL_POSITION_NED at the loop rate -> take the first sample
+as home -> start the control loop holding home (`mavquad.controlloop`) -> after 1 s of
+setpoints switch to the offboard mode (retrying with backoff) and arm, in the order the
+autopilot wants -> fly the mission (take-off, the named pattern, landing, all relative to
+home) -> detect touchdown -> disarm.
+Our own HEARTBEAT (onboard controller, component 191) goes out at 1 Hz all along.
+
+SIGINT / SIGTERM: land from where the vehicle is, disarm, write the logs, exit 0; a second
+signal disarms at once (forced).  Before arming a signal just ends the program.
+
+Logs in --log DIR: flight.tlog (both directions), flight.csv (`FLIGHT_COLUMNS`, flushed every
+0.5 s), metrics.json (`mavquad report`) and summary.json (loop, latency and step statistics).
+Exit status: 0 flown (or interrupted and landed), 1 the vehicle refused or was lost, 2 bad
+input or no vehicle.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import signal
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from mavquad.commands import command_long, result_name
+from mavquad.config import CONTROLLERS, ControllerConfig
+from mavquad.controlloop import FLIGHT_COLUMNS, ControlLoop, warn
+from mavquad.flightlog import read_csv
+from mavquad.link import MavLink
+from mavquad.metrics import flight_metrics
+from mavquad.outputs import OUTPUTS, Autopilot, autopilot_for, make_output
+from mavquad.recorder import CsvRecorder
+from mavquad.report import report
+from mavquad.telemetry import ONBOARD_COMPONENT, Telemetry
+from mavquad.trajectories import (
+    LANDING_BELOW_M,
+    PATTERNS,
+    Sequence,
+    landing_segment,
+    mission,
+    pattern_segments,
+)
+from mavquad.vehicle import load_vehicle
+
+EXIT_REFUSED, EXIT_USAGE = 1, 2
+PRESTREAM_S = 1.0  # setpoints stream this long before mode switch and arming (PX4: > 2 Hz, ~1 s)
+MODE_TIMEOUT_S = 5.0
+ARM_TIMEOUT_S = 3.5  # as MAVSDK: three tries, 0.5 s apart (here 0.25 s doubling)
+STREAM_ACK_TIMEOUT_S = 1.0  # SET_MESSAGE_INTERVAL is only a request: no ACK is not an error
+LANDED_TIMEOUT_S = 5.0  # after the landing reference ends, disarm even without touchdown
+EXTENDED_SYS_STATE_HZ = 5.0
+SUPERVISOR_PERIOD_S = 0.05
+FORCE_DISARM = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in the air
+
+
+class FlightError(Exception):
+    """A flight that cannot go on; `code` is the exit status."""
+
+    def __init__(self, message: str, code: int = EXIT_REFUSED):
+        super().__init__(message)
+        self.code = code
+
+
+class Interrupted(Exception):
+    """A signal arrived before take-off."""
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--connect", required=True)
+    parser.add_argument(
+        "--connect", default="udpin:0.0.0.0:14540", help="MAVLink URL (default: %(default)s)"
+    )
+    parser.add_argument("--controller", choices=CONTROLLERS, default="mpc")
+    parser.add_argument(
+        "--trajectory", default="hover", help=f"one of {', '.join(PATTERNS)} (default: hover)"
+    )
+    parser.add_argument("--duration", type=float, help="s spent in the pattern (default: its own)")
+    parser.add_argument(
+        "--rate-hz", type=float, default=ControllerConfig.rate_hz, help="control loop rate"
+    )
+    parser.add_argument("--log", help="log folder (default: logs/fly-<date>-<time>)")
+    parser.add_argument(
+        "--output",
+        choices=("auto", *OUTPUTS),
+        default="auto",
+        help="setpoint message; auto: by autopilot (generic: actuator, PX4, ArduPilot: rates)",
+    )
+    parser.add_argument("--vehicle", default="default", help="shipped vehicle name or TOML path")
+    parser.add_argument(
+        "--lockstep", action="store_true", help="one tick per telemetry sample, echoing its time"
+    )
+    parser.add_argument("--takeoff-altitude-m", type=float, default=1.0)
+    parser.add_argument("--heartbeat-timeout-s", type=float, default=10.0)
+    parser.add_argument(
+        "--target-system", type=int, default=1, help="the vehicle's system id (also ours)"
+    )
 
 
 def run_from_args(args) -> int:
-    raise ValueError("mavquad fly is not available yet")
+    if not args.takeoff_altitude_m > 0:
+        raise ValueError("--takeoff-altitude-m must be > 0")
+    if not args.heartbeat_timeout_s > 0:
+        raise ValueError("--heartbeat-timeout-s must be > 0")
+    vehicle = load_vehicle(args.vehicle)
+    config = ControllerConfig(controller=args.controller, rate_hz=args.rate_hz)
+    pattern = pattern_segments(args.trajectory, vehicle, config, args.duration)
+    log_dir = Path(args.log or time.strftime("logs/fly-%Y%m%d-%H%M%S"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    flight = Flight(args, vehicle, config, pattern, log_dir)
+    code = asyncio.run(flight.run())
+    if flight.recorder is not None and flight.recorder.rows:
+        print(summarize(flight, log_dir))
+    return code
+
+
+class Flight:
+    """One `mavquad fly`: the supervisor around the control loop."""
+
+    def __init__(self, args, vehicle, config: ControllerConfig, pattern, log_dir: Path):
+        self.args, self.vehicle, self.config, self.pattern = args, vehicle, config, pattern
+        self.log_dir = log_dir
+        self.telemetry = Telemetry(args.target_system)
+        self.link: MavLink | None = None
+        self.loop: ControlLoop | None = None
+        self.recorder: CsvRecorder | None = None
+        self.autopilot: Autopilot | None = None
+        self.output_name = args.output
+        self.home = np.zeros(3)
+        self.mission: Sequence | None = None
+        self.signals = 0
+        self._signalled = asyncio.Event()
+        self._tasks: list[asyncio.Task] = []
+        self._loop_task: asyncio.Task | None = None
+
+    async def run(self) -> int:
+        """Fly; returns the exit status after printing why on stderr if not 0."""
+        tlog = self.log_dir / "flight.tlog"
+        tlog.unlink(missing_ok=True)
+        self.link = await MavLink.open(
+            self.args.connect, self.args.target_system, ONBOARD_COMPONENT, tlog_path=tlog
+        )
+        self.link.on_message(self.telemetry.handle)
+        running = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            running.add_signal_handler(sig, self._on_signal)
+        try:
+            self._tasks.append(asyncio.create_task(self._heartbeats()))
+            await self._prepare()
+            await self._take_off()
+            return await self._fly()
+        except Interrupted:
+            warn("interrupted before take-off")
+            return 0
+        except FlightError as exc:
+            warn(f"error: {exc}")
+            return exc.code
+        finally:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                running.remove_signal_handler(sig)
+            await self._close()
+
+    def _on_signal(self) -> None:
+        self.signals += 1
+        self._signalled.set()
+        if self.signals == 1 and self.loop is not None and self.loop.flying:
+            warn("signal: landing (signal again to disarm at once)")
+
+    async def _heartbeats(self) -> None:
+        msg = self.link.mav.heartbeat_encode(
+            mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
+            mavlink2.MAV_AUTOPILOT_INVALID,
+            0,
+            0,
+            mavlink2.MAV_STATE_ACTIVE,
+        )
+        while True:
+            self.link.send(msg)
+            await asyncio.sleep(1.0)
+
+    async def _before_take_off(self, awaitable):
+        """Await awaitable unless a signal arrives first (then Interrupted)."""
+        task = asyncio.ensure_future(awaitable)
+        signalled = asyncio.ensure_future(self._signalled.wait())
+        await asyncio.wait({task, signalled}, return_when=asyncio.FIRST_COMPLETED)
+        signalled.cancel()
+        if not task.done():
+            task.cancel()
+            raise Interrupted
+        return task.result()
+
+    async def _prepare(self) -> None:
+        """Find the vehicle, start its telemetry and the control loop, holding where it is."""
+        args = self.args
+        heartbeat = await self._before_take_off(
+            self.telemetry.wait_heartbeat(args.heartbeat_timeout_s)
+        )
+        if heartbeat is None:
+            raise FlightError(
+                f"no heartbeat from a vehicle on {args.connect} within "
+                f"{args.heartbeat_timeout_s:g} s",
+                EXIT_USAGE,
+            )
+        try:
+            self.autopilot = autopilot_for(heartbeat.autopilot)
+        except ValueError as exc:
+            raise FlightError(str(exc), EXIT_USAGE) from None
+        if self.output_name == "auto":
+            self.output_name = self.autopilot.output
+        streams = [(mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 1e6 / EXTENDED_SYS_STATE_HZ)]
+        if not args.lockstep:  # in lockstep the vehicle sends both on every tick by itself
+            interval_us = 1e6 / self.config.rate_hz
+            streams += [
+                (mavlink2.MAVLINK_MSG_ID_ATTITUDE, interval_us),
+                (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, interval_us),
+            ]
+        for message_id, interval in streams:
+            result = await self._before_take_off(
+                self._command(
+                    mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+                    (message_id, interval),
+                    STREAM_ACK_TIMEOUT_S,
+                )
+            )
+            if result != mavlink2.MAV_RESULT_ACCEPTED:
+                name = mavlink2.mavlink_map[message_id].msgname
+                warn(f"the vehicle did not accept streaming {name}: {self._result(result)}")
+        first = await self._before_take_off(self.telemetry.wait_sample(args.heartbeat_timeout_s))
+        if first is None:
+            raise FlightError(
+                f"no ATTITUDE and LOCAL_POSITION_NED from the vehicle within "
+                f"{args.heartbeat_timeout_s:g} s"
+            )
+        self.home = first.state[:3].copy()
+        # the MPC's floor sits as deep as the landing goes, so it never holds the vehicle off
+        # the ground it lands on
+        self.config = config = replace(
+            self.config, floor_altitude_m=-(self.home[2] + LANDING_BELOW_M)
+        )
+        self.mission = mission(self.pattern, self.home, first.state[5], args.takeoff_altitude_m)
+        output = make_output(self.output_name, self.link, self.vehicle, args.target_system)
+        self.recorder = CsvRecorder(self.log_dir / "flight.csv", FLIGHT_COLUMNS)
+        self.loop = ControlLoop(
+            self.telemetry,
+            output,
+            self.vehicle,
+            config,
+            config.build_controller(self.vehicle),
+            self.mission,
+            args.lockstep,
+            self.recorder,
+        )
+        self._loop_task = asyncio.create_task(self.loop.run())
+        self._tasks.append(self._loop_task)
+
+    async def _take_off(self) -> None:
+        """Stream setpoints for PRESTREAM_S, switch to the offboard mode and arm (in the order
+        the autopilot wants), start the plan.  A signal meanwhile lands once airborne."""
+        ticks = math.ceil(PRESTREAM_S * self.config.rate_hz)
+        await self._before_take_off(self._until(lambda: self.loop.sent >= ticks))
+        if not self.autopilot.arm_first:
+            await self._set_mode()
+        await self._arm()
+        if self.autopilot.arm_first:
+            try:
+                await self._set_mode()
+            except FlightError:
+                with contextlib.suppress(FlightError):
+                    await self._disarm(force=False)  # still on the ground
+                raise
+        self.loop.start()
+
+    async def _arm(self) -> None:
+        result = await self._command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1,), ARM_TIMEOUT_S)
+        if result is None:
+            raise FlightError(f"no answer to arming within {ARM_TIMEOUT_S:g} s")
+        if result != mavlink2.MAV_RESULT_ACCEPTED:
+            raise FlightError(f"arming denied: {result_name(result)}")
+
+    async def _set_mode(self) -> None:
+        """Switch to the autopilot's offboard mode, retrying with backoff until it is accepted."""
+        ap = self.autopilot
+        deadline = time.monotonic() + MODE_TIMEOUT_S
+        pause_s = 0.25
+        result = None
+        while (left := deadline - time.monotonic()) > 0:
+            result = await self._command(
+                mavlink2.MAV_CMD_DO_SET_MODE,
+                (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *ap.mode_params),
+                left,
+            )
+            if result == mavlink2.MAV_RESULT_ACCEPTED:
+                return
+            await asyncio.sleep(min(pause_s, max(0.0, deadline - time.monotonic())))
+            pause_s *= 2
+        if result is None:
+            raise FlightError(
+                f"no answer to the switch to {ap.mode_name} within {MODE_TIMEOUT_S:g} s"
+            )
+        raise FlightError(f"switch to {ap.mode_name} refused: {result_name(result)}")
+
+    async def _fly(self) -> int:
+        """Fly the plan until touchdown (or a signal's landing), then disarm."""
+        loop, telemetry = self.loop, self.telemetry
+        lost_s = self.args.heartbeat_timeout_s
+        landing_now = False
+        seen_in_mode = False  # a HEARTBEAT showed the vehicle armed in our mode
+        while True:
+            await self._supervise()
+            if self.signals >= 2:
+                warn("second signal: disarming now")
+                await self._disarm(force=True)
+                return 0
+            if self.signals == 1 and not landing_now:
+                here, heading = loop.position, telemetry.sample.state[5]
+                landing = landing_segment(here, self.home[2])
+                loop.replan(Sequence(here, [landing], heading))
+                landing_now = True
+            in_mode = (
+                telemetry.armed and telemetry.heartbeat.custom_mode == self.autopilot.custom_mode
+            )
+            if seen_in_mode and not in_mode:
+                if not telemetry.armed and self._landing_at_ground():
+                    warn("the vehicle disarmed itself at touchdown")
+                    return 0
+                raise FlightError(
+                    f"the vehicle left {self.autopilot.mode_name} or disarmed: it has control"
+                )
+            seen_in_mode |= in_mode
+            if time.monotonic() - telemetry.sample.arrival_s > lost_s:
+                raise FlightError(f"no telemetry for {lost_s:g} s: the vehicle is lost")
+            if self._landing_at_ground() and self._touched_down():
+                break
+        await self._disarm(force=False)
+        return 0
+
+    def _landing_at_ground(self) -> bool:
+        """The plan is landing and its reference has reached the ground."""
+        loop = self.loop
+        start_s, _ = loop.plan.trajectory.span_s("landing")
+        return loop.plan_time_s >= start_s and loop.ref_state[2] >= self.home[2]
+
+    def _touched_down(self) -> bool:
+        """Landed (as the vehicle or its telemetry says), or out of time for it."""
+        if self.telemetry.on_ground(self.home[2]):
+            return True
+        _, end_s = self.loop.plan.trajectory.span_s("landing")
+        if self.loop.plan_time_s > end_s + LANDED_TIMEOUT_S:
+            warn(f"no touchdown {LANDED_TIMEOUT_S:g} s after the landing: disarming anyway")
+            return True
+        return False
+
+    async def _disarm(self, force: bool) -> None:
+        params = (0, FORCE_DISARM) if force else (0,)
+        result = await self._command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, params, ARM_TIMEOUT_S)
+        if result != mavlink2.MAV_RESULT_ACCEPTED:
+            raise FlightError(f"disarm refused: {self._result(result)}: the vehicle is armed")
+
+    async def _command(self, command: int, params, timeout_s: float) -> int | None:
+        return await command_long(self.link, self.telemetry, command, params, timeout_s)
+
+    @staticmethod
+    def _result(result: int | None) -> str:
+        return "no answer" if result is None else result_name(result)
+
+    async def _supervise(self) -> None:
+        """Wait one supervisor period; raise what the control loop died of, if it did."""
+        await asyncio.sleep(SUPERVISOR_PERIOD_S)
+        if self._loop_task.done():
+            self._loop_task.result()
+            raise FlightError("the control loop stopped")
+
+    async def _until(self, condition) -> None:
+        while not condition():
+            await self._supervise()
+
+    async def _close(self) -> None:
+        if self.loop is not None:
+            self.loop.stop()
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        if self.recorder is not None:
+            self.recorder.close()
+        await self.link.close()
+
+
+def summarize(flight: Flight, log_dir: Path) -> str:
+    """Write metrics.json and summary.json of a flown flight; return a few lines about it."""
+    loop, args = flight.loop, flight.args
+    metrics = report(log_dir)["flight"]
+    log = read_csv(log_dir / "flight.csv")
+    stats = loop.stats
+    wall_s = (stats.ended_s or time.monotonic()) - stats.started_s
+    flown_s = float(log["t"][-1]) + loop.period_s
+    scheduled = round(flown_s / loop.period_s)  # ticks due, run or skipped
+    latency = log["latency_ms"][np.isfinite(log["latency_ms"])]
+    summary = {
+        "trajectory": args.trajectory,
+        "controller": args.controller,
+        "output": flight.output_name,
+        "autopilot": flight.autopilot.name,
+        "lockstep": args.lockstep,
+        "rate_hz": loop.config.rate_hz,
+        **asdict(stats),
+        "deadline_share": 1.0 - stats.missed_deadlines / scheduled,
+        "flown_s": flown_s,
+        "wall_s": wall_s,
+        "real_time_factor": flown_s / wall_s if wall_s > 0 else None,
+        "tick_late_ms": _percentiles(log["tick_late_ms"]),
+        "work_ms": _percentiles(log["work_ms"]),
+        "latency_ms": _percentiles(latency),
+        "solve_ms": metrics["solve_ms"],
+        "link": flight.link.stats.as_dict(),
+    }
+    lines = [
+        f"flew {args.trajectory} with {args.controller} over {flight.output_name} "
+        f"({flight.autopilot.name}, {loop.config.rate_hz:g} Hz"
+        f"{', lockstep' if args.lockstep else ''}): {flown_s:.1f} s in {wall_s:.1f} s, "
+        f"{stats.ticks} ticks, {stats.missed_deadlines} missed deadlines "
+        f"({100 * summary['deadline_share']:.1f} % on time), tick late p99 "
+        f"{_fmt(summary['tick_late_ms']['p99'], 'ms')}",
+        f"tracking RMSE {metrics['rmse_m']:.3f} m (x {metrics['rmse_axis_m']['x']:.3f}, "
+        f"y {metrics['rmse_axis_m']['y']:.3f}, z {metrics['rmse_axis_m']['z']:.3f}), "
+        f"max error {metrics['max_error_m']:.3f} m, max tilt {metrics['max_tilt_deg']:.1f} deg",
+    ]
+    if "step" in [segment.name for segment in flight.mission.segments]:
+        summary["step"] = _step_metrics(log, flight.mission.span_s("step"))
+        for axis, m in summary["step"].items():
+            lines.append(
+                f"step {axis}: rise {_fmt(m['rise_s'], 's')}, settle {_fmt(m['settle_s'], 's')}, "
+                f"overshoot {_fmt(m['overshoot_pct'], '%')}"
+            )
+    solve, latency = metrics["solve_ms"], summary["latency_ms"]
+    lines.append(
+        f"solve p50 {_fmt(solve['p50'], 'ms')}, p99 {_fmt(solve['p99'], 'ms')}; telemetry to "
+        f"setpoint p50 {_fmt(latency['p50'], 'ms')}, p99 {_fmt(latency['p99'], 'ms')}"
+    )
+    if stats.stale_episodes:
+        lines.append(
+            f"telemetry lost {stats.stale_episodes} time(s): {stats.safe_ticks} safe ticks"
+        )
+    (log_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    lines.append(f"logs: {log_dir}/ flight.csv, flight.tlog, metrics.json, summary.json")
+    return "\n".join(lines)
+
+
+def _step_metrics(log, span_s: tuple[float, float]) -> dict:
+    """Step response per axis over one span of the flight."""
+    start_s, end_s = span_s
+    inside = (log["t"] >= start_s) & (log["t"] < end_s)
+    part = {k: v[inside] for k, v in log.items()}
+    return flight_metrics(part, step_axes=("x", "y", "z"))["step"]
+
+
+def _percentiles(values) -> dict:
+    values = np.asarray(values, dtype=float)
+    if values.size == 0:
+        return {"p50": None, "p99": None, "p99.9": None, "max": None}
+    return {
+        "p50": float(np.percentile(values, 50)),
+        "p99": float(np.percentile(values, 99)),
+        "p99.9": float(np.percentile(values, 99.9)),
+        "max": float(values.max()),
+    }
+
+
+def _fmt(value, unit: str) -> str:
+    return "n/a" if value is None else f"{value:.2f} {unit}"

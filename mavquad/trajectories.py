@@ -2,8 +2,10 @@
 
 Every trajectory answers `sample(t)` for an array of times with a `TrajectorySample`; the
 flatness module turns that into attitude, rate, thrust and torque references.  Built-ins:
-hover, step (shaped to what the vehicle can fly), line, helix, figure-eight, and waypoints
-from a file.  Positions given "in the paper's frame" go through `frames.paper_to_ned`.
+hover, step (shaped to what the vehicle can fly), line, helix, figure-eight, waypoints from a
+file, and a `Sequence` of such segments flown one after another.  `mission` builds a whole
+flight by name (take-off, the named pattern, landing) relative to where the vehicle arms.
+Positions given "in the paper's frame" go through `frames.paper_to_ned`.
 """
 
 from __future__ import annotations
@@ -12,8 +14,15 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from mavquad.config import ControllerConfig
+    from mavquad.vehicle import Vehicle
+
+SMOOTHSTEP7_PEAK_RATIO = 35 / 16  # peak speed of a smoothstep7 move over its mean speed
 
 
 @dataclass
@@ -87,6 +96,11 @@ class SCurveProfile:
             acc * self._scale,
             jerk * self._scale,
         )
+
+
+def rest_to_rest_duration_s(distance_m: float, peak_speed_mps: float) -> float:
+    """Duration of a `smoothstep7` move over distance_m whose peak speed is peak_speed_mps."""
+    return SMOOTHSTEP7_PEAK_RATIO * distance_m / peak_speed_mps
 
 
 def ramped_phase(t: np.ndarray, omega: float, ramp_s: float) -> tuple[np.ndarray, ...]:
@@ -239,8 +253,7 @@ class Waypoints:
         self.segments = []
         t = dwell_s
         for a, b in zip(points[:-1], points[1:], strict=True):
-            # smoothstep7 peaks at 35/16 of the mean speed: pick the duration for the cruise speed
-            duration = max(0.5, 35 / 16 * float(np.linalg.norm(b - a)) / speed_mps)
+            duration = max(0.5, rest_to_rest_duration_s(float(np.linalg.norm(b - a)), speed_mps))
             self.segments.append(SmoothMove(a, b, duration, t))
             t += duration + dwell_s
         self.duration_s = t
@@ -269,3 +282,191 @@ class Waypoints:
             for name in ("pos", "vel", "acc", "jerk"):
                 getattr(out, name)[active] = getattr(part, name)
         return out
+
+
+def eased_time(t, duration_s: float, ease_s: float) -> tuple[np.ndarray, ...]:
+    """A segment clock σ(t) on [0, duration_s] that starts and ends at rest, with 3 derivatives.
+
+    σ' ramps from 0 to 1 over ease_s (`ramped_phase`), stays 1, and ramps back to 0 over the
+    last ease_s, so any trajectory flown on σ starts and ends with zero velocity, acceleration
+    and jerk; σ runs from 0 to duration_s - ease_s.
+    """
+    t = np.clip(np.asarray(t, dtype=float), 0.0, duration_s)
+    head = ramped_phase(t, 1.0, ease_s)
+    tail = ramped_phase(duration_s - t, 1.0, ease_s)
+    late = t > 0.5 * duration_s
+    return (
+        np.where(late, duration_s - ease_s - tail[0], head[0]),
+        np.where(late, tail[1], head[1]),
+        np.where(late, -tail[2], head[2]),
+        np.where(late, tail[3], head[3]),
+    )
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One part of a `Sequence`: `trajectory` flown from its own t = 0 for duration_s.
+
+    ease_s > 0 flies it on `eased_time`, so one that does not start or end at rest (a helix,
+    a figure-eight) joins its neighbours smoothly; 0 flies it as it is.
+    """
+
+    trajectory: object
+    duration_s: float
+    ease_s: float = 0.0
+    name: str = ""
+
+    def __post_init__(self):
+        if not self.duration_s > 0 or not 0 <= 2 * self.ease_s <= self.duration_s:
+            raise ValueError(
+                f"segment {self.name!r}: need duration_s > 0 and 0 <= ease_s <= duration_s / 2"
+            )
+
+    def sample(self, t) -> TrajectorySample:
+        """The trajectory at segment time t (eased), by the chain rule through σ(t)."""
+        t = np.asarray(t, dtype=float)
+        if self.ease_s == 0:
+            return self.trajectory.sample(t)
+        sigma, d1, d2, d3 = eased_time(t, self.duration_s, self.ease_s)
+        s = self.trajectory.sample(sigma)
+        w1, w2, w3 = d1[:, None], d2[:, None], d3[:, None]
+        return TrajectorySample(
+            s.pos,
+            s.vel * w1,
+            s.acc * w1**2 + s.vel * w2,
+            s.jerk * w1**3 + 3 * s.acc * w1 * w2 + s.vel * w3,
+            s.yaw,
+            s.yaw_rate * d1,
+        )
+
+
+class Sequence:
+    """Segments flown one after another, each shifted in position to start where the last ended.
+
+    At rest at `start_ned` before the first segment and at the last one's end after it;
+    `yaw_rad` is added to every segment's heading.
+    """
+
+    def __init__(self, start_ned, segments, yaw_rad: float = 0.0):
+        if not segments:
+            raise ValueError("a sequence needs at least one segment")
+        self.start_ned = np.asarray(start_ned, dtype=float)
+        self.segments = tuple(segments)
+        self.yaw_rad = yaw_rad
+        starts, offsets = [], []
+        t, here = 0.0, self.start_ned
+        for seg in self.segments:
+            ends = seg.sample(np.array([0.0, seg.duration_s]))
+            starts.append(t)
+            offsets.append(here - ends.pos[0])
+            t += seg.duration_s
+            here = ends.pos[1] + offsets[-1]
+        self.start_s = tuple(starts)
+        self._offsets = offsets
+        self.duration_s = t
+        self.end_ned = here
+        self._end_yaw = float(ends.yaw[1]) + yaw_rad
+
+    def span_s(self, name: str) -> tuple[float, float]:
+        """(start, end) time of the first segment called name."""
+        for seg, t0 in zip(self.segments, self.start_s, strict=True):
+            if seg.name == name:
+                return t0, t0 + seg.duration_s
+        raise KeyError(name)
+
+    def sample(self, t) -> TrajectorySample:
+        t = np.asarray(t, dtype=float)
+        out = _still(t, self.start_ned, self.yaw_rad)
+        for seg, t0, offset in zip(self.segments, self.start_s, self._offsets, strict=True):
+            active = (t >= t0) & (t < t0 + seg.duration_s)
+            part = seg.sample(t[active] - t0)
+            out.pos[active] = part.pos + offset
+            for name in ("vel", "acc", "jerk", "yaw_rate"):
+                getattr(out, name)[active] = getattr(part, name)
+            out.yaw[active] = part.yaw + self.yaw_rad
+        after = t >= self.duration_s
+        out.pos[after], out.yaw[after] = self.end_ned, self._end_yaw
+        return out
+
+
+TAKEOFF_SPEED_MPS = 1.0  # peak climb speed of the take-off
+LANDING_SPEED_MPS = 0.75  # peak descent speed of the landing
+LANDING_BELOW_M = 0.15  # the landing ends this far below the take-off point, to touch down
+HELIX_RADIUS_M = 1.0
+HELIX_PERIOD_S = 8.0
+HELIX_CLIMB_MPS = 0.1
+FIGURE8_PERIOD_S = 10.0
+PATTERNS = ("hover", "step", "line", "helix", "figure8", "waypoints:FILE", "demo")
+
+
+def _step(vehicle: Vehicle, config: ControllerConfig) -> SmoothMove:
+    """The paper's step to (1, 1, 1) m, shaped to the vehicle (as in the step experiment)."""
+    from mavquad.experiments import step_trajectory  # imports this module: import it late
+
+    return step_trajectory(vehicle, config)
+
+
+def pattern_segments(
+    name: str, vehicle: Vehicle, config: ControllerConfig, duration_s: float | None = None
+) -> list[Segment]:
+    """The named flight pattern as segments relative to its own start (see PATTERNS).
+
+    duration_s overrides the time spent in a single pattern (not `demo`); each pattern ends at
+    rest.  `waypoints:FILE` reads a TOML file (`Waypoints.from_file`), its first point placed
+    where the take-off ends.
+    """
+    from mavquad.frames import paper_to_ned
+
+    origin = np.zeros(3)
+    helix = Helix(origin, HELIX_RADIUS_M, HELIX_PERIOD_S, HELIX_CLIMB_MPS)
+    helix_segment = Segment(helix, 2 * HELIX_PERIOD_S, HELIX_PERIOD_S / 4, name="helix")
+    if name == "demo":
+        return [Segment(_step(vehicle, config), 5.0, name="step"), helix_segment]
+    moving_s = 0.0  # how long a pattern that is not eased moves: its shortest duration
+    if name.startswith("waypoints:"):
+        waypoints = Waypoints.from_file(name.removeprefix("waypoints:"))
+        segment = Segment(waypoints, waypoints.duration_s)
+        moving_s = waypoints.duration_s
+    elif name == "hover":
+        segment = Segment(Hover(origin), 10.0)
+    elif name == "step":
+        step = _step(vehicle, config)
+        segment, moving_s = Segment(step, 5.0), step.duration_s
+    elif name == "line":  # the paper's line experiment from its start: (0, 1, 3) -> (2, 2, 5) m
+        line = SmoothMove(origin, paper_to_ned((2, 1, 2)), 4.0, 1.0)
+        segment, moving_s = Segment(line, 8.0), line.t_start_s + line.duration_s
+    elif name == "helix":
+        segment = helix_segment
+    elif name == "figure8":
+        eight = FigureEight(origin, period_s=FIGURE8_PERIOD_S)
+        segment = Segment(eight, 2 * FIGURE8_PERIOD_S, FIGURE8_PERIOD_S / 4)
+    else:
+        raise ValueError(f"unknown trajectory {name!r}: choose from {', '.join(PATTERNS)}")
+    if duration_s is None:
+        return [Segment(segment.trajectory, segment.duration_s, segment.ease_s, name)]
+    if duration_s < moving_s:
+        raise ValueError(
+            f"duration {duration_s:g} s is too short for {name}: it moves for {moving_s:.3g} s"
+        )
+    return [Segment(segment.trajectory, duration_s, min(segment.ease_s, duration_s / 2), name)]
+
+
+def landing_segment(from_ned, ground_z_ned: float) -> Segment:
+    """A smooth vertical descent from from_ned to LANDING_BELOW_M below ground_z_ned."""
+    start = np.asarray(from_ned, dtype=float)
+    end = np.array([start[0], start[1], ground_z_ned + LANDING_BELOW_M])
+    drop_m = max(0.0, end[2] - start[2])
+    duration = max(0.5, rest_to_rest_duration_s(drop_m, LANDING_SPEED_MPS))
+    return Segment(SmoothMove(start, end, duration), duration, name="landing")
+
+
+def mission(
+    pattern: list[Segment], home_ned, yaw_rad: float, takeoff_altitude_m: float
+) -> Sequence:
+    """Take off takeoff_altitude_m above home_ned, fly the pattern from there, land below it."""
+    home = np.asarray(home_ned, dtype=float)
+    hover_point = home - np.array([0.0, 0.0, takeoff_altitude_m])
+    climb_s = rest_to_rest_duration_s(takeoff_altitude_m, TAKEOFF_SPEED_MPS)
+    takeoff = Segment(SmoothMove(home, hover_point, climb_s), climb_s, name="takeoff")
+    flown = Sequence(hover_point, pattern)
+    return Sequence(home, [takeoff, *pattern, landing_segment(flown.end_ned, home[2])], yaw_rad)

@@ -1,0 +1,296 @@
+"""The offboard control loop: each tick estimates, looks up the reference, solves and sends.
+
+The order of operations is `mavquad.simulate.fly`'s; what differs is where time comes from.
+Real time: tick k is due at t0 + k / rate on time.monotonic(), so the loop never drifts; t0
+follows the telemetry's phase (a first-order phase lock, by a fraction of a millisecond a tick)
+so that ticks fall just after samples arrive, and a setpoint answers a sample a fifth of a
+period old rather than anything up to one.  A tick
+that wakes a whole period late skips the ticks it missed (the estimator predicts through them)
+and counts them as missed deadlines; so does a tick whose setpoint leaves after the next tick
+was due.  Lockstep (PROTOCOL.md): one tick per telemetry sample, at the vehicle's time, which
+the setpoint echoes.
+
+Until `start` the loop holds the plan's first sample (at rest where the vehicle is) and logs
+nothing; `start` re-initializes the estimator at the latest measurement and starts the plan's
+clock.  While telemetry is stale the output's safe command goes out instead; when samples
+return the estimator is re-initialized at the first of them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import signal
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from mavquad.config import ControllerConfig
+from mavquad.control import ControlOutput
+from mavquad.flightlog import LOG_COLUMNS
+from mavquad.mixer import Mixer
+from mavquad.model import hover_wrench
+from mavquad.outputs import Output
+from mavquad.recorder import CsvRecorder
+from mavquad.reference import Reference, flat_reference
+from mavquad.telemetry import STALE_S, Sample, Telemetry
+from mavquad.vehicle import Vehicle
+
+# appended to LOG_COLUMNS: how late the tick started (lockstep: after its sample arrived); the
+# CPU time it took to send its setpoint (not wall time, so the host's stalls do not count);
+# time from the telemetry sample's arrival to that setpoint (NaN on ticks without a new
+# sample); 1 on ticks that sent the safe command
+LOG_EXTRA = ("tick_late_ms", "work_ms", "latency_ms", "safe")
+FLIGHT_COLUMNS = LOG_COLUMNS + LOG_EXTRA
+TELEMETRY_PHASE = 0.2  # real time: ticks are due this share of a period after a sample arrives
+PHASE_GAIN = 0.05  # share of the phase error corrected per tick (a ~20-tick time constant)
+
+
+def warn(text: str) -> None:
+    print(f"mavquad: {text}", file=sys.stderr, flush=True)
+
+
+@dataclass
+class Plan:
+    """A trajectory, its flat reference on the loop's grid, and the tick its clock starts at."""
+
+    trajectory: object
+    reference: Reference
+    start_tick: int | None = None  # None: not started, hold the first sample
+
+    def index(self, k: int) -> int:
+        return 0 if self.start_tick is None else max(0, k - self.start_tick)
+
+
+@dataclass
+class LoopStats:
+    """Counters over the ticks since `start` (the flight's ticks)."""
+
+    ticks: int = 0
+    missed_deadlines: int = 0  # skipped ticks and setpoints sent after the next tick was due
+    safe_ticks: int = 0
+    stale_episodes: int = 0
+    started_s: float | None = None  # time.monotonic() of `start`
+    ended_s: float | None = None
+
+
+class ControlLoop:
+    """Runs the controller against the vehicle until `stop`; `start`/`replan` steer it."""
+
+    def __init__(
+        self,
+        telemetry: Telemetry,
+        output: Output,
+        vehicle: Vehicle,
+        config: ControllerConfig,
+        controller,
+        trajectory,
+        lockstep: bool = False,
+        recorder: CsvRecorder | None = None,
+    ):
+        self.telemetry, self.output, self.vehicle, self.config = telemetry, output, vehicle, config
+        self.controller, self.lockstep, self.recorder = controller, lockstep, recorder
+        self.period_s = config.dt_s
+        self.window = controller.horizon + 1  # reference samples per tick
+        self.hover = hover_wrench(vehicle)
+        self.hover_share = Mixer.for_vehicle(vehicle).rotor_thrusts(self.hover) / (
+            vehicle.motor_thrust_max_n
+        )
+        self.stats = LoopStats()
+        self.plan = self._plan(trajectory)
+        self.ref_state = self.plan.reference.state[0]
+        self.sent = 0  # setpoints sent, before and after `start`
+        self.estimator = config.build_estimator(vehicle, telemetry.sample.state)
+        self._wrench = self.hover
+        self._force = np.zeros(3)
+        self._k = -1
+        self._first_tick = 0  # of the flight, set by `start`
+        self._seq = 0
+        self._stale_since: float | None = None
+        self._stopped = False
+
+    # --- steering, from the supervisor ------------------------------------------------------
+
+    def start(self) -> None:
+        """Start the plan's clock at the next tick, from a fresh estimate of the latest sample."""
+        self.estimator = self.config.build_estimator(self.vehicle, self.telemetry.sample.state)
+        self.plan.start_tick = self._first_tick = self._k + 1
+        self.stats.started_s = time.monotonic()
+
+    def replan(self, trajectory) -> None:
+        """Fly trajectory from the next tick on (its t = 0), e.g. a landing from here."""
+        plan = self._plan(trajectory)
+        plan.start_tick = self._k + 1
+        self.plan = plan
+
+    def stop(self) -> None:
+        self._stopped = True
+        if self.stats.started_s is not None and self.stats.ended_s is None:
+            self.stats.ended_s = time.monotonic()
+
+    @property
+    def flying(self) -> bool:
+        return self.stats.started_s is not None
+
+    @property
+    def plan_time_s(self) -> float:
+        """Time on the current plan's clock (0 before it starts)."""
+        return self.plan.index(self._k) * self.period_s
+
+    @property
+    def flight_time_s(self) -> float:
+        """Time since `start`, on the loop's clock (the vehicle's, in lockstep)."""
+        return (self._k - self._first_tick) * self.period_s
+
+    @property
+    def position(self) -> np.ndarray:
+        """The latest measured NED position."""
+        return self.telemetry.sample.state[:3]
+
+    def _plan(self, trajectory) -> Plan:
+        ticks = math.ceil(trajectory.duration_s / self.period_s) + self.window + 1
+        grid = np.arange(ticks) * self.period_s
+        return Plan(
+            trajectory, flat_reference(self.vehicle, trajectory, grid, self.config.yaw_return_s)
+        )
+
+    # --- the loop ---------------------------------------------------------------------------
+
+    async def run(self) -> None:
+        """Tick until `stop`: on the loop's own clock, or on the vehicle's in lockstep."""
+        if self.lockstep:
+            await self._run_lockstep()
+        else:
+            await self._run_realtime()
+
+    async def _run_realtime(self) -> None:
+        period = self.period_s
+        t0 = time.monotonic()
+        k = 0
+        while not self._stopped:
+            due = t0 + k * period
+            delay = due - time.monotonic()
+            await asyncio.sleep(max(0.0, delay))  # always yield: telemetry is parsed meanwhile
+            if self._stopped:
+                return
+            now = time.monotonic()
+            behind = int((now - t0) / period) - k
+            if behind > 0:
+                self._predict_through(behind)
+                k += behind
+                due = t0 + k * period
+            self._k = k
+            self._tick(now, now - due, round((due - t0) * 1e6))
+            if self.flying and time.monotonic() > due + period:
+                self.stats.missed_deadlines += 1
+            k += 1
+            age_s = now - self.telemetry.sample.arrival_s
+            if age_s < STALE_S:  # follow the telemetry's phase (modulo one period)
+                error_s = (age_s - TELEMETRY_PHASE * period + period / 2) % period - period / 2
+                t0 -= PHASE_GAIN * error_s
+
+    async def _run_lockstep(self) -> None:
+        period_ms = self.period_s * 1e3
+        boot_ms = None
+        mismatch_warned = False
+        while not self._stopped:
+            sample = await self.telemetry.wait_sample(STALE_S)
+            now = time.monotonic()
+            if sample is None:  # the vehicle's clock stands still: nothing to log
+                last = self.telemetry.sample
+                self._blind(last.time_boot_ms * 1000)
+                continue
+            boot_ms = sample.time_boot_ms if boot_ms is None else boot_ms
+            ticks = (sample.time_boot_ms - boot_ms) / period_ms
+            k = round(ticks)
+            if abs(ticks - k) > 0.25 and not mismatch_warned:
+                mismatch_warned = True
+                warn(f"the vehicle's ticks are not {period_ms:g} ms apart: give it this --rate-hz")
+            if k <= self._k:
+                continue  # a sample of a tick already answered
+            if self._k >= 0:
+                self._predict_through(k - self._k - 1)
+            self._k = k
+            self._tick(now, now - sample.arrival_s, sample.time_boot_ms * 1000)
+
+    def _predict_through(self, skipped: int) -> None:
+        """Ticks that were never run: the estimator predicts through them with the last command."""
+        for _ in range(skipped):
+            self.estimator.update(None, self._wrench)
+        if self.flying and not self.lockstep:
+            self.stats.missed_deadlines += skipped
+
+    def _tick(self, now: float, late_s: float, time_us: int) -> None:
+        """Estimate, look up the reference window, solve, send the setpoint stamped time_us."""
+        cpu_s = time.thread_time()
+        sample = self.telemetry.sample
+        if self.telemetry.stale(now):
+            self._blind(time_us)
+            self._log(sample, None, cpu_s, late_s, math.nan)
+            return
+        fresh = sample.seq != self._seq
+        if self._stale_since is not None:
+            gap_s = sample.arrival_s - self._stale_since
+            warn(f"telemetry back after a {gap_s:.2f} s gap: estimator re-initialized")
+            self.estimator = self.config.build_estimator(self.vehicle, sample.state)
+            self._stale_since = None
+            fresh = True
+        self._seq = sample.seq
+        x_hat, self._force = self.estimator.update(sample.state if fresh else None, self._wrench)
+        ref_state, ref_wrench, ref_rate = self.plan.reference.window(
+            self.plan.index(self._k), self.window, self._force
+        )
+        self.ref_state = ref_state[0]
+        out = self.controller.command(x_hat, ref_state, ref_wrench, ref_rate)
+        if out.info.get("status") == "interrupted":
+            # OSQP's Ctrl-C listener swallowed a SIGINT that arrived during the solve: pass it on
+            signal.raise_signal(signal.SIGINT)
+        self.output.send(out, time_us)
+        self.sent += 1
+        self._wrench = out.wrench
+        latency_s = time.monotonic() - sample.arrival_s if fresh else math.nan
+        self._log(sample, out, cpu_s, late_s, latency_s)
+
+    def _blind(self, time_us: int) -> None:
+        """Stale telemetry: send the safe command; warn once per episode."""
+        if self._stale_since is None:
+            self._stale_since = self.telemetry.sample.arrival_s  # the last sample seen
+            self.stats.stale_episodes += self.flying
+            warn(f"telemetry stale (> {STALE_S:g} s): sending hover thrust, level")
+        self.ref_state = self.plan.reference.window(self.plan.index(self._k), 1)[0][0]
+        self.output.send_safe(float(self.telemetry.sample.state[5]), time_us)
+        self.sent += 1
+        self._wrench = self.hover
+
+    def _log(self, sample: Sample, out: ControlOutput | None, cpu_s: float, late_s, latency_s):
+        if not self.flying:
+            return
+        work_s = time.thread_time() - cpu_s
+        stats = self.stats
+        stats.ticks += 1
+        if out is None:
+            stats.safe_ticks += 1
+            shares, wrench, solve = self.hover_share, self.hover, (0.0, 0, 0)
+        else:
+            shares = out.rotor_thrusts_n / self.vehicle.motor_thrust_max_n
+            wrench, solve = out.wrench, (out.solve_ms, out.fallback, out.saturated)
+        ref = self.ref_state
+        if self.recorder is not None:
+            self.recorder.append(
+                (
+                    self.flight_time_s,
+                    *sample.state,
+                    *ref[:3],
+                    ref[5],
+                    *shares,
+                    *wrench,
+                    *self._force,
+                    *solve,
+                    late_s * 1e3,
+                    work_s * 1e3,
+                    latency_s * 1e3,
+                    out is None,
+                )
+            )

@@ -1,0 +1,150 @@
+"""What the offboard controller knows of its vehicle: the latest of each message that matters.
+
+A `Telemetry` is the link's on_message callback.  It keeps only the newest ATTITUDE and
+LOCAL_POSITION_NED (so a burst never queues up behind the control loop) and pairs them into a
+12-state measurement of `mavquad.model`, read straight from MAVLink's frames (PROTOCOL.md).
+A sample is complete when both messages carry the same time_boot_ms (mavquad-sitl stamps
+them together) or when each has been renewed since the last sample (PX4 stamps them apart).
+It also keeps the autopilot's HEARTBEAT and landed state, and hands COMMAND_ACKs to waiters.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+AUTOPILOT_COMPONENT = mavlink2.MAV_COMP_ID_AUTOPILOT1
+ONBOARD_COMPONENT = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # ours: ACKs to others are not
+_NOT_VEHICLES = (mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER)
+_ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+STALE_S = 0.25  # a sample older than this is stale: the controller must not act on it
+LANDED_Z_TOLERANCE_M = 0.03  # within this of the ground (NED z) ...
+LANDED_SPEED_MPS = 0.05  # ... and slower than this vertically ...
+LANDED_HOLD_S = 0.5  # ... for this long counts as landed, when the vehicle does not say
+LANDED_STATE_FRESH_S = 1.0  # an EXTENDED_SYS_STATE older than this is not believed
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One measurement: the 12-state, the vehicle's time of it, and when it completed here."""
+
+    state: np.ndarray
+    time_boot_ms: int
+    arrival_s: float  # time.monotonic()
+    seq: int  # counts completed samples from 1
+
+
+class Telemetry:
+    """The latest state and status of the autopilot (system_id, component 1)."""
+
+    def __init__(
+        self, system_id: int, clock=time.monotonic, own_component: int = ONBOARD_COMPONENT
+    ) -> None:
+        self.system_id, self.own_component = system_id, own_component
+        self.clock = clock
+        self.heartbeat: mavlink2.MAVLink_heartbeat_message | None = None
+        self.landed_state = mavlink2.MAV_LANDED_STATE_UNDEFINED
+        self._landed_state_s = -float("inf")  # when landed_state arrived
+        self.sample: Sample | None = None
+        self._attitude = self._position = None
+        self._fresh_attitude = self._fresh_position = False
+        self._new_heartbeat = asyncio.Event()
+        self._new_sample = asyncio.Event()
+        self._acks: dict[int, asyncio.Future] = {}
+        self._still_since: float | None = None
+
+    @property
+    def armed(self) -> bool:
+        return self.heartbeat is not None and bool(self.heartbeat.base_mode & _ARMED)
+
+    def handle(self, msg) -> None:
+        """on_message callback: keep what matters from the autopilot, drop everything else."""
+        if msg.get_srcSystem() != self.system_id or msg.get_srcComponent() != AUTOPILOT_COMPONENT:
+            return
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            if msg.type not in _NOT_VEHICLES and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID:
+                self.heartbeat = msg
+                self._new_heartbeat.set()
+        elif kind == "ATTITUDE":
+            self._attitude, self._fresh_attitude = msg, True
+            self._pair()
+        elif kind == "LOCAL_POSITION_NED":
+            self._position, self._fresh_position = msg, True
+            self._pair()
+        elif kind == "EXTENDED_SYS_STATE":
+            self.landed_state, self._landed_state_s = msg.landed_state, self.clock()
+        elif kind == "COMMAND_ACK":
+            waiter = self._acks.get(msg.command)
+            ours = msg.target_component in (0, self.own_component)  # 0: before MAVLink 2
+            if ours and waiter is not None and not waiter.done():
+                waiter.set_result(msg)
+
+    def _pair(self) -> None:
+        att, pos = self._attitude, self._position
+        if att is None or pos is None:
+            return
+        same_time = att.time_boot_ms == pos.time_boot_ms
+        if not (same_time or (self._fresh_attitude and self._fresh_position)):
+            return
+        self._fresh_attitude = self._fresh_position = False
+        state = np.array(
+            [pos.x, pos.y, pos.z, att.roll, att.pitch, att.yaw, pos.vx, pos.vy, pos.vz]
+            + [att.rollspeed, att.pitchspeed, att.yawspeed]
+        )
+        seq = self.sample.seq + 1 if self.sample else 1
+        stamp = max(att.time_boot_ms, pos.time_boot_ms)
+        self.sample = Sample(state, stamp, self.clock(), seq)
+        self._new_sample.set()
+
+    async def wait_heartbeat(self, timeout_s: float):
+        """The first autopilot HEARTBEAT, or None after timeout_s."""
+        return self.heartbeat if await self._wait(self._new_heartbeat, timeout_s) else None
+
+    async def wait_sample(self, timeout_s: float) -> Sample | None:
+        """The next completed sample (the latest, if several completed meanwhile), or None."""
+        self._new_sample.clear()
+        return self.sample if await self._wait(self._new_sample, timeout_s) else None
+
+    @staticmethod
+    async def _wait(event: asyncio.Event, timeout_s: float) -> bool:
+        try:
+            async with asyncio.timeout(timeout_s):
+                await event.wait()
+        except TimeoutError:
+            return False
+        return True
+
+    def expect_ack(self, command: int) -> asyncio.Future:
+        """A future for the next COMMAND_ACK of command (one waiter per command at a time)."""
+        waiter = asyncio.get_running_loop().create_future()
+        self._acks[command] = waiter
+        return waiter
+
+    def stale(self, now_s: float) -> bool:
+        """No sample yet, or the latest is older than STALE_S."""
+        return self.sample is None or now_s - self.sample.arrival_s > STALE_S
+
+    def on_ground(self, ground_z_ned: float) -> bool:
+        """Landed: the vehicle says so (a fresh EXTENDED_SYS_STATE), or fresh telemetry shows it
+        resting at ground level for LANDED_HOLD_S; call it regularly, it times the rest."""
+        now = self.clock()
+        if (
+            self.landed_state == mavlink2.MAV_LANDED_STATE_ON_GROUND
+            and now - self._landed_state_s < LANDED_STATE_FRESH_S
+        ):
+            return True
+        if self.stale(now):
+            self._still_since = None
+            return False
+        z, vz = self.sample.state[2], self.sample.state[8]
+        if z < ground_z_ned - LANDED_Z_TOLERANCE_M or abs(vz) > LANDED_SPEED_MPS:
+            self._still_since = None
+            return False
+        if self._still_since is None:
+            self._still_since = now
+        return now - self._still_since >= LANDED_HOLD_S

@@ -1,0 +1,204 @@
+"""Benchmark `mavquad fly` against a real `mavquad-sitl` over UDP on 127.0.0.1; prints JSON.
+
+    python tools/bench_loop.py --json            # full run (about 3 minutes)
+    python tools/bench_loop.py --json --quick    # a fast check (about 40 s)
+
+What is measured, each from its own pair of processes (SITL generic profile, controller MPC
+N = 20 flying the figure-eight; numbers from the controller's summary.json and flight.csv):
+- a real-time flight at 100 Hz for --seconds: the share of ticks within deadline, tick
+  lateness p99 (jitter), telemetry-to-setpoint latency p50 / p99, the CPU share of each
+  process over the flight (from /proc/<pid>/stat);
+- the highest loop rate (of --rates) whose short flight keeps 99.9 % of deadlines, and the
+  highest whose tick work (CPU time from wake to setpoint sent, 99.9th percentile) fits in its
+  period: the rate the loop would hold on a host that never took the CPU away;
+- a lockstep flight of --lockstep-seconds: its real-time factor (simulated / wall seconds);
+- the host itself: how long a busy loop with nothing to wait for is kept off the CPU (the
+  stalls every deadline above also suffers), and the load average before the runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from mavquad.config import ControllerConfig  # noqa: E402
+from mavquad.trajectories import mission, pattern_segments  # noqa: E402
+from mavquad.vehicle import load_vehicle  # noqa: E402
+
+TRAJECTORY = "figure8"
+DEADLINE_SHARE = 0.999
+CLOCK_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
+STALL_MS = 2.0  # a busy loop that does not run for this long was kept off the CPU
+POLL_S = 0.2
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def cpu_s(pid: int) -> float | None:
+    """User + system CPU time of a live process (s), None once it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) * CLOCK_TICK_S
+
+
+def pattern_seconds(flight_s: float) -> float:
+    """Pattern duration that makes the whole flight (take-off, pattern, landing) flight_s."""
+    vehicle, config = load_vehicle("default"), ControllerConfig()
+
+    def total(pattern_s: float) -> float:
+        segments = pattern_segments(TRAJECTORY, vehicle, config, pattern_s)
+        return mission(segments, [0.0, 0.0, 0.0], 0.0, 1.0).duration_s
+
+    pattern_s = flight_s
+    for _ in range(3):  # the landing depends on where the pattern ends: iterate
+        pattern_s = max(1.0, pattern_s + flight_s - total(pattern_s))
+    return pattern_s
+
+
+def fly(rate_hz: float, flight_s: float, lockstep: bool = False) -> dict:
+    """One SITL + controller pair; the controller's summary plus CPU shares."""
+    port = free_udp_port()
+    with tempfile.TemporaryDirectory() as log_dir:
+        sitl_cmd = [
+            sys.executable, "-m", "sitl.cli", "--profile", "generic", "--gcs", "none",
+            "--offboard", f"udpout:127.0.0.1:{port}", "--offboard-source-port", "0",
+            "--rate-hz", f"{rate_hz:g}", "--log-level", "warning",
+        ]  # fmt: skip
+        fly_cmd = [
+            sys.executable, "-m", "mavquad.cli", "fly", "--connect", f"udpin:127.0.0.1:{port}",
+            "--controller", "mpc", "--trajectory", TRAJECTORY,
+            "--duration", f"{pattern_seconds(flight_s):.3f}", "--rate-hz", f"{rate_hz:g}",
+            "--log", log_dir,
+        ]  # fmt: skip
+        if lockstep:
+            sitl_cmd.append("--lockstep")
+            fly_cmd.append("--lockstep")
+        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.PIPE, "cwd": ROOT}
+        sitl = subprocess.Popen(sitl_cmd, **quiet, text=True)
+        controller = subprocess.Popen(fly_cmd, **quiet, text=True)
+        csv = Path(log_dir) / "flight.csv"
+        window = []  # (wall, controller cpu, sitl cpu) while flying
+        deadline = time.monotonic() + flight_s * 3 + 60
+        try:
+            while controller.poll() is None:
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"the flight at {rate_hz:g} Hz did not end")
+                sample = (time.monotonic(), cpu_s(controller.pid), cpu_s(sitl.pid))
+                if csv.exists() and csv.stat().st_size > 1000 and None not in sample:
+                    window.append(sample)
+                time.sleep(POLL_S)
+        finally:
+            sitl.terminate()
+            sitl_err = sitl.communicate(timeout=10)[1]
+            fly_err = controller.communicate(timeout=10)[1]
+        if controller.returncode != 0:
+            raise RuntimeError(f"mavquad fly failed:\n{fly_err}\n{sitl_err}")
+        summary = json.loads((Path(log_dir) / "summary.json").read_text())
+    (t0, c0, s0), (t1, c1, s1) = window[0], window[-1]
+    return {
+        "rate_hz": rate_hz,
+        "lockstep": lockstep,
+        "flown_s": summary["flown_s"],
+        "wall_s": summary["wall_s"],
+        "real_time_factor": summary["real_time_factor"],
+        "ticks": summary["ticks"],
+        "missed_deadlines": summary["missed_deadlines"],
+        "deadline_share": summary["deadline_share"],
+        "tick_late_ms": summary["tick_late_ms"],
+        "work_ms": summary["work_ms"],
+        "compute_fits": summary["work_ms"]["p99.9"] < 1e3 / rate_hz,
+        "latency_ms": summary["latency_ms"],
+        "solve_ms": summary["solve_ms"],
+        "cpu_share": {"controller": (c1 - c0) / (t1 - t0), "sitl": (s1 - s0) / (t1 - t0)},
+    }
+
+
+def host_stalls(seconds: float) -> dict:
+    """Gaps in a busy loop: time the host took the CPU away from a process that never waits."""
+    gaps = []
+    end = time.perf_counter() + seconds
+    last = time.perf_counter()
+    while last < end:
+        now = time.perf_counter()
+        if now - last > STALL_MS * 1e-3:
+            gaps.append((now - last) * 1e3)
+        last = now
+    return {
+        "seconds": seconds,
+        "stalls_over_2ms": len(gaps),
+        "max_ms": max(gaps, default=0.0),
+        "stalled_share": sum(gaps) / 1e3 / seconds,
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="print JSON only")
+    parser.add_argument("--quick", action="store_true", help="short runs, for a fast check")
+    parser.add_argument("--seconds", type=float, default=60.0, help="the 100 Hz flight, s")
+    parser.add_argument("--rates", default="100,150,200,250,300", help="loop rates to try, Hz")
+    parser.add_argument("--rate-seconds", type=float, default=15.0, help="each rate's flight")
+    parser.add_argument("--lockstep-seconds", type=float, default=20.0)
+    args = parser.parse_args()
+    if not (ROOT / "sitl" / "cli.py").exists():
+        print("bench_loop: sitl/cli.py does not exist yet: no mavquad-sitl to fly against")
+        return 1
+    if args.quick:
+        args.seconds, args.rate_seconds, args.rates = 10.0, 8.0, "100,200,300"
+    result = {
+        "host": {"cpus": os.cpu_count(), "load_average_1min": os.getloadavg()[0]},
+        "trajectory": TRAJECTORY,
+    }
+    result["host"]["busy_loop"] = host_stalls(2.0 if args.quick else 5.0)
+    result["realtime_100hz"] = fly(100.0, args.seconds)
+    searched = [fly(float(rate), args.rate_seconds) for rate in args.rates.split(",")]
+    held = [r["rate_hz"] for r in searched if r["deadline_share"] >= DEADLINE_SHARE]
+    fits = [r["rate_hz"] for r in searched if r["compute_fits"]]
+    result["rate_search"] = searched
+    result["max_rate_hz_holding_99_9"] = max(held, default=None)
+    result["max_rate_hz_work_fits_99_9"] = max(fits, default=None)
+    result["lockstep"] = fly(100.0, args.lockstep_seconds, lockstep=True)
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    rt = result["realtime_100hz"]
+    print(
+        f"100 Hz real time, {rt['flown_s']:.0f} s: {100 * rt['deadline_share']:.2f} % on time, "
+        f"tick late p99 {rt['tick_late_ms']['p99']:.2f} ms, latency p50 "
+        f"{rt['latency_ms']['p50']:.2f} / p99 {rt['latency_ms']['p99']:.2f} ms, CPU "
+        f"controller {100 * rt['cpu_share']['controller']:.0f} %, "
+        f"SITL {100 * rt['cpu_share']['sitl']:.0f} %"
+    )
+    for r in searched:
+        print(
+            f"{r['rate_hz']:g} Hz: {100 * r['deadline_share']:.2f} % on time, tick work p99.9 "
+            f"{r['work_ms']['p99.9']:.2f} ms"
+        )
+    print(f"highest rate holding 99.9 %: {result['max_rate_hz_holding_99_9']}")
+    print(f"highest rate whose tick work fits 99.9 %: {result['max_rate_hz_work_fits_99_9']}")
+    print(f"lockstep: real-time factor {result['lockstep']['real_time_factor']:.2f}")
+    stalls = result["host"]["busy_loop"]
+    print(
+        f"host: busy loop stalled {stalls['stalls_over_2ms']} times, max {stalls['max_ms']:.0f} ms"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
