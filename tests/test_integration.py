@@ -123,9 +123,10 @@ def test_helix_over_mavlink_lockstep(tmp_path, profile):
     assert summary["real_time_factor"] > 1.0  # lockstep runs faster than real time
 
 
-def test_helix_over_mavlink_realtime(tmp_path):
-    _, metrics = fly(tmp_path, "generic", "helix", lockstep=False)
-    assert metrics["rmse_m"] <= 0.03
+@pytest.mark.parametrize("profile", ["generic", "px4"])
+def test_helix_over_mavlink_realtime(tmp_path, profile):
+    _, metrics = fly(tmp_path, profile, "helix", lockstep=False)
+    assert metrics["rmse_m"] <= (0.03 if profile == "generic" else 0.06)
 
 
 def test_tlog_holds_both_directions(tmp_path):
