@@ -1,0 +1,309 @@
+"""Hostile and broken links, measured: the SITL and the controller as real processes on loopback.
+
+    python tools/chaos.py --json      # about three minutes; prints one JSON object
+    python tools/chaos.py             # the same, as a table
+
+Scenarios, each a real-time helix flight (`mavquad fly --trajectory helix`, generic profile):
+- clean: the baseline RMSE;
+- flood: tools/flood.py sends 11 000 junk datagrams per second at the SITL's offboard port for
+  the whole flight: datagrams sent and rejected per kind, RMSE, and whether a daemon died;
+- loss_delay: sitl.relay between them, 20 % loss and 20 ms one-way delay each way;
+- blackout: sitl.relay drops everything for 2 s in flight: the SITL's failsafe reaction time
+  (from the blackout's start to its HOLD heartbeat) and whether the controller takes back over;
+- kill9: `kill -9` of the controller while it flies: how many seconds of tlog and CSV were lost
+  (the last record on disk against the moment of the kill), and the SITL's hold-then-land.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from pymavlink import mavutil
+
+PYTHON = sys.executable
+HOLD, LAND = 2, 3  # generic profile custom modes (docs/PROTOCOL.md)
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def stop(process: subprocess.Popen, timeout_s: float = 15.0) -> int:
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+    return process.returncode
+
+
+class Flight:
+    """One SITL, optionally a relay in front of the controller, and one `mavquad fly`."""
+
+    def __init__(self, folder: Path, relay_args=(), fly_args=("--trajectory", "helix")):
+        self.folder = folder
+        folder.mkdir(parents=True, exist_ok=True)
+        self.sitl_port = free_udp_port()  # the SITL's own offboard socket (what a flood hits)
+        self.gcs_port = free_udp_port()
+        self.controller_port = free_udp_port()
+        vehicle_target = free_udp_port() if relay_args else self.controller_port
+        self.stats_file = folder / "sitl_stats.json"
+        self.processes = {}
+        self.gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{self.gcs_port}", source_system=255)
+        if relay_args:
+            self.processes["relay"] = subprocess.Popen(
+                [
+                    PYTHON,
+                    "-m",
+                    "sitl.relay",
+                    "--listen",
+                    f"127.0.0.1:{vehicle_target}",
+                    "--forward",
+                    f"127.0.0.1:{self.controller_port}",
+                    *relay_args,
+                ],
+                stdout=subprocess.PIPE,
+                text=True,
+            )
+            self.processes["relay"].stdout.readline()  # {"listening": ...}
+        self.relay_started = time.monotonic()
+        self.processes["sitl"] = subprocess.Popen(
+            [
+                PYTHON,
+                "-m",
+                "sitl.cli",
+                "--offboard",
+                f"udpout:127.0.0.1:{vehicle_target}",
+                "--offboard-source-port",
+                str(self.sitl_port),
+                "--gcs",
+                f"udpout:127.0.0.1:{self.gcs_port}",
+                "--gcs-source-port",
+                "0",
+                "--stats-file",
+                str(self.stats_file),
+            ],
+            stdout=(folder / "sitl.log").open("w"),
+            stderr=subprocess.STDOUT,
+        )
+        self.processes["fly"] = subprocess.Popen(
+            [
+                PYTHON,
+                "-m",
+                "mavquad.cli",
+                "fly",
+                "--connect",
+                f"udpin:127.0.0.1:{self.controller_port}",
+                "--controller",
+                "mpc",
+                "--log",
+                str(folder / "log"),
+                *fly_args,
+            ],
+            stdout=(folder / "fly.log").open("w"),
+            stderr=subprocess.STDOUT,
+        )
+
+    def heartbeats(self, until, timeout_s: float) -> list:
+        """(wall time, custom_mode, armed) of the vehicle's heartbeats until `until(history)`."""
+        history = []
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and not until(history):
+            msg = self.gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+            if msg is not None and msg.get_srcComponent() == 1:
+                armed = bool(msg.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                history.append((time.monotonic(), msg.custom_mode, armed))
+        return history
+
+    def wait_flight(self, timeout_s: float = 180.0) -> int:
+        try:
+            return self.processes["fly"].wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.processes["fly"].kill()
+            return -9
+
+    def finish(self) -> dict:
+        """Stop everything; exit codes, metrics, SITL counters."""
+        codes = {name: stop(p) for name, p in self.processes.items()}
+        self.gcs.close()
+        result = {"exit_codes": codes}
+        metrics = self.folder / "log" / "metrics.json"
+        if metrics.exists():
+            result["rmse_m"] = json.loads(metrics.read_text())["flight"]["rmse_m"]
+        if self.stats_file.exists():
+            result["sitl_stats"] = json.loads(self.stats_file.read_text())
+        return result
+
+
+def crashed(result: dict) -> int:
+    """Daemons that died on their own: killed by a signal other than our SIGTERM, or an exit
+    code other than 0 (the controller may exit 1 when it lands after losing the vehicle)."""
+    return sum(
+        1
+        for name, code in result["exit_codes"].items()
+        if code is not None and code not in (0, 1 if name == "fly" else 0)
+    )
+
+
+def scenario_clean(folder: Path) -> dict:
+    flight = Flight(folder)
+    flight.wait_flight()
+    return flight.finish()
+
+
+def scenario_flood(folder: Path, rate: int, seconds: float) -> dict:
+    flight = Flight(folder)
+    flood = subprocess.run(
+        [
+            PYTHON,
+            "tools/flood.py",
+            f"127.0.0.1:{flight.sitl_port}",
+            "--rate",
+            str(rate),
+            "--seconds",
+            str(seconds),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    flight.wait_flight()
+    result = flight.finish()
+    result["flood"] = json.loads(flood.stdout) if flood.returncode == 0 else flood.stderr.strip()
+    return result
+
+
+def scenario_loss_delay(folder: Path) -> dict:
+    flight = Flight(folder, ("--loss", "0.2", "--delay-ms", "20", "--seed", "1"))
+    flight.wait_flight()
+    return flight.finish()
+
+
+def scenario_blackout(folder: Path, start_s: float = 14.0, length_s: float = 2.0) -> dict:
+    flight = Flight(folder, ("--blackout", f"{start_s}:{length_s}", "--seed", "1"))
+    blackout_at = flight.relay_started + start_s
+    seen = flight.heartbeats(lambda h: bool(h) and h[-1][1] == HOLD, start_s + length_s + 10.0)
+    holds = [t for t, mode, _ in seen if mode == HOLD]
+    code = flight.wait_flight()
+    result = flight.finish()
+    result["failsafe_reaction_s"] = holds[0] - blackout_at if holds else None
+    result["controller_took_back_over"] = code == 0
+    return result
+
+
+def _last_tlog_record_s(path: Path) -> float | None:
+    """Wall time (Unix s) of the last whole record of a tlog."""
+    log = mavutil.mavlink_connection(str(path))
+    last = None
+    while (msg := log.recv_match()) is not None:
+        last = msg._timestamp
+    return last
+
+
+def scenario_kill9(folder: Path) -> dict:
+    flight = Flight(folder, fly_args=("--trajectory", "hover", "--duration", "60"))
+    flying = flight.heartbeats(lambda h: bool(h) and h[-1][1:] == (1, True), 30.0)
+    time.sleep(3.0)  # fly a while: the logs have something to lose
+    killed_unix = time.time()
+    flight.processes["fly"].send_signal(signal.SIGKILL)
+    flight.processes["fly"].wait()
+    after = flight.heartbeats(lambda h: bool(h) and not h[-1][2], 60.0)
+    result = flight.finish()
+    log = folder / "log"
+    last_tlog = _last_tlog_record_s(log / "flight.tlog")
+    rows = (log / "flight.csv").read_text().strip().splitlines()
+    complete = all(len(r.split(",")) == len(rows[0].split(",")) for r in rows)
+    modes = [mode for _, mode, _ in after]
+    result.update(
+        airborne_before_kill=bool(flying),
+        tlog_seconds_lost=None if last_tlog is None else killed_unix - last_tlog,
+        csv_rows=len(rows) - 1,
+        csv_rows_whole=complete,
+        sitl_held_then_landed=HOLD in modes
+        and LAND in modes
+        and modes.index(HOLD) < modes.index(LAND),
+        disarmed_after=bool(after) and not after[-1][2],
+    )
+    result["exit_codes"].pop("fly")  # killed on purpose
+    return result
+
+
+def run(rate: int, flood_seconds: float) -> dict:
+    with tempfile.TemporaryDirectory(prefix="mavquad-chaos-") as tmp:
+        root = Path(tmp)
+        results = {
+            "clean": scenario_clean(root / "clean"),
+            "flood": scenario_flood(root / "flood", rate, flood_seconds),
+            "loss_delay": scenario_loss_delay(root / "loss_delay"),
+            "blackout": scenario_blackout(root / "blackout"),
+            "kill9": scenario_kill9(root / "kill9"),
+        }
+    clean = results["clean"].get("rmse_m")
+    for name in ("flood", "loss_delay", "blackout"):
+        rmse = results[name].get("rmse_m")
+        results[name]["rmse_vs_clean"] = rmse / clean if rmse and clean else None
+    results["crashes"] = sum(crashed(r) for r in results.values())
+    return results
+
+
+def table(results: dict) -> str:
+    flood = results["flood"]
+    sent = flood.get("flood", {}) if isinstance(flood.get("flood"), dict) else {}
+    rejected = flood.get("sitl_stats", {})
+    lines = ["| scenario | helix RMSE, mm | x clean | notes |", "|---|---|---|---|"]
+    for name in ("clean", "flood", "loss_delay", "blackout"):
+        r = results[name]
+        rmse = r.get("rmse_m")
+        ratio = r.get("rmse_vs_clean")
+        note = ""
+        if name == "flood":
+            note = f"{sent.get('sent', '?')} datagrams at {sent.get('rate_achieved', '?')}/s"
+        if name == "blackout":
+            note = (
+                f"failsafe after {r['failsafe_reaction_s']:.2f} s; took back over: "
+                f"{r['controller_took_back_over']}"
+                if r.get("failsafe_reaction_s")
+                else ""
+            )
+        lines.append(
+            f"| {name} | {rmse * 1e3:.1f} | {'' if ratio is None else f'{ratio:.2f}'} | {note} |"
+            if rmse
+            else f"| {name} | n/a | | {note} |"
+        )
+    k = results["kill9"]
+    lines.append(
+        f"| kill9 | | | tlog lost {k['tlog_seconds_lost']:.2f} s, CSV rows whole: "
+        f"{k['csv_rows_whole']}, SITL held then landed: {k['sitl_held_then_landed']} |"
+    )
+    lines.append(f"\ncrashes: {results['crashes']}")
+    lines.append(f"flood sent by kind: {json.dumps(sent.get('by_kind', {}))}")
+    lines.append(f"SITL rejected: {json.dumps(rejected.get('counters', rejected))}")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--flood-rate", type=int, default=11_000, help="datagrams per second")
+    parser.add_argument("--flood-seconds", type=float, default=30.0)
+    args = parser.parse_args()
+    results = run(args.flood_rate, args.flood_seconds)
+    print(json.dumps(results, indent=2, default=str) if args.json else table(results))
+    return 0 if results["crashes"] == 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
