@@ -31,6 +31,7 @@ logger = logging.getLogger(__name__)
 
 RX_QUEUE_MAX = 10_000  # received messages kept for recv(); the oldest is dropped beyond this
 FLUSH_PERIOD = 0.5  # s between tlog flushes (the most a kill -9 can lose)
+MAX_RESYNCS = 64  # failed frame candidates tried per datagram; the rest of it counts as junk
 
 _V1, _V2 = 0xFE, 0xFD  # start-of-frame markers
 _MAGIC = re.compile(rb"[\xfd\xfe]")
@@ -38,6 +39,11 @@ _MAX_FRAME = 280  # MAVLink 2: 10 header + 255 payload + 2 crc + 13 signature
 _SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
 _SETUP_SIGNING = mavlink2.MAVLINK_MSG_ID_SETUP_SIGNING  # carries the key: never logged
 _SIGNING_EPOCH_US = 1420070400 * 1_000_000  # 2015-01-01T00:00:00Z, origin of signing timestamps
+_MESSAGES = mavlink2.mavlink_map  # message id -> class (crc_extra)
+
+# pymavlink logs every signature check at INFO ("new stream", "old timestamp"): per-packet noise
+# that an attacker controls; LinkStats counts the same events.
+logging.getLogger("pymavlink").setLevel(logging.WARNING)
 
 
 @dataclass
@@ -50,6 +56,7 @@ class LinkStats:
     tx_dropped_no_peer: int = 0  # nobody to send to (udpin before a sender, tcp disconnected)
     rx_bad_crc: int = 0
     rx_bad_signature: int = 0  # wrong key, or a replayed / stale timestamp
+    rx_replayed: int = 0  # of rx_bad_signature: signed with our key, but its timestamp was not new
     rx_unsigned_rejected: int = 0
     rx_junk_bytes: int = 0  # bytes outside any frame
     rx_mavlink1: int = 0
@@ -76,18 +83,29 @@ def _frame_size(buf: bytearray, pos: int) -> int:
     return 12 + buf[pos + 1] + (13 if buf[pos + 2] & _SIGNED else 0)
 
 
+def _crc_ok(frame: bytearray, crc_extra: int) -> bool:
+    """The frame's checksum matches (MAVLink 1 or 2, signed or not)."""
+    end = len(frame) - 2 - (13 if frame[0] == _V2 and frame[2] & _SIGNED else 0)
+    crc = mavlink2.x25crc(frame[1:end] + bytes((crc_extra,))).crc
+    return crc == frame[end] | frame[end + 1] << 8
+
+
 class _Codec(mavlink2.MAVLink):
     """pymavlink's codec, but a packet's timestamp only counts once its signature is verified.
 
     pymavlink 2.4.50 records the timestamp before comparing signatures, so a single forged packet
     with a future timestamp would make every genuine packet of that stream look like a replay.
+    `replayed` tells whether the last signature checked was ours but its timestamp not new.
     """
+
+    replayed = False
 
     def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
         digest = hashlib.sha256(self.signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
-        return hmac.compare_digest(digest, bytes(msgbuf[-6:])) and super().check_signature(
-            msgbuf, srcSystem, srcComponent
-        )
+        genuine = hmac.compare_digest(digest, bytes(msgbuf[-6:]))
+        verified = genuine and super().check_signature(msgbuf, srcSystem, srcComponent)
+        self.replayed = genuine and not verified
+        return verified
 
 
 class MavLink:
@@ -117,22 +135,27 @@ class MavLink:
         accept_unsigned: Callable[[int], bool] | None = None,
         source_port: int | None = None,
         answer_senders: bool = False,
+        signing_link_id: int = 0,
     ) -> MavLink:
         """Open the endpoint named by url; raise LinkError if it cannot be used.
 
         A udpout with answer_senders=True also replies to the last sender of a good message
-        (as PX4 SITL's links do), not only to its fixed target.
+        (as PX4 SITL's links do), not only to its fixed target. With a signing key, only a
+        verified signed message moves that reply address, and signing_link_id (0..255) tells
+        this link's signature stream apart from others of the same system and component.
         """
         endpoint = parse_url(url)
         if not 1 <= source_system <= 255 or not 0 <= source_component <= 255:
             raise LinkError("source_system must be 1..255 and source_component 0..255")
         if signing_key is not None and len(signing_key) != 32:
             raise LinkError("signing_key must be 32 bytes")
+        if not 0 <= signing_link_id <= 255:
+            raise LinkError("signing_link_id must be 0..255")
         if source_port is not None and endpoint.kind != "udpout":
             raise LinkError("source_port only applies to udpout:")
         link = cls(source_system, source_component)
         if signing_key is not None:
-            link._setup_signing(bytes(signing_key), accept_unsigned)
+            link._setup_signing(bytes(signing_key), accept_unsigned, signing_link_id)
         link._transport = await open_transport(
             endpoint, link._feed, link.stats, source_port, answer_senders
         )
@@ -146,13 +169,31 @@ class MavLink:
         link._flusher = asyncio.create_task(link._housekeeping())
         return link
 
-    def _setup_signing(self, key: bytes, accept_unsigned: Callable[[int], bool] | None) -> None:
+    def _setup_signing(
+        self, key: bytes, accept_unsigned: Callable[[int], bool] | None, link_id: int
+    ) -> None:
         signing = self.mav.signing
-        signing.secret_key, signing.link_id, signing.timestamp = key, 0, _signing_now()
+        signing.secret_key, signing.link_id, signing.timestamp = key, link_id, _signing_now()
         signing.sign_outgoing = True
         signing.allow_unsigned_callback = lambda _mav, msg_id: bool(
             accept_unsigned is not None and accept_unsigned(msg_id)
         )
+
+    @property
+    def signing(self) -> bool:
+        """Whether this link signs what it sends and verifies what it receives."""
+        return self.mav.signing.secret_key is not None
+
+    def change_signing_key(self, key: bytes, initial_timestamp: int = 0) -> None:
+        """Sign and verify with key from now on (SETUP_SIGNING); replay protection carries over.
+
+        initial_timestamp (signing units, 10 us since 2015) only ever moves our clock forward.
+        """
+        if not self.signing or len(key) != 32:
+            raise LinkError("change_signing_key needs a signing link and a 32-byte key")
+        signing = self.mav.signing
+        signing.secret_key = bytes(key)
+        signing.timestamp = max(signing.timestamp, initial_timestamp, _signing_now())
 
     def send(self, msg: MAVLink_message) -> None:
         """Pack msg with our ids (signed if enabled) and send it; transport errors are counted."""
@@ -171,11 +212,12 @@ class MavLink:
 
         On a frame that fails its CRC we resynchronise one byte after its start marker rather
         than skipping its claimed length (as pymavlink's parser does), so junk that looks like
-        a header cannot swallow the good frame behind it.
+        a header cannot swallow the good frame behind it. A datagram gets MAX_RESYNCS tries:
+        junk made of start markers would otherwise cost a decode attempt per byte.
         """
         self.stats.rx_bytes += len(data)
         buf += data
-        pos = 0
+        pos, resyncs = 0, 0
         while pos < len(buf):
             match = _MAGIC.search(buf, pos)
             start = match.start() if match else len(buf)
@@ -188,6 +230,9 @@ class MavLink:
                 break  # wait for the rest of this frame
             if end <= len(buf) and self._decode(buf[pos:end], source):
                 pos = end
+            elif final and (resyncs := resyncs + 1) >= MAX_RESYNCS:
+                self.stats.rx_junk_bytes += len(buf) - pos
+                pos = len(buf)
             else:
                 self.stats.rx_junk_bytes += 1
                 pos += 1
@@ -196,8 +241,16 @@ class MavLink:
     def _decode(self, frame: bytearray, source: tuple | None) -> bool:
         """Decode one candidate frame, deliver or count it; False if it was not a real frame."""
         stats = self.stats
-        if frame[0] == _V2 and frame[2] & ~_SIGNED:
+        v2 = frame[0] == _V2
+        if v2 and frame[2] & ~_SIGNED:
             stats.rx_other_errors += 1  # unknown incompat flag
+            return False
+        kind = _MESSAGES.get(frame[7] | frame[8] << 8 | frame[9] << 16 if v2 else frame[5])
+        if kind is None:
+            stats.rx_unknown_id += 1
+            return False  # no CRC extra to check it with: rescan its bytes
+        if not _crc_ok(frame, kind.crc_extra):  # before pymavlink, which is slower to say no
+            stats.rx_bad_crc += 1
             return False
         try:
             msg = self.mav.decode(frame)
@@ -212,20 +265,18 @@ class MavLink:
                 stats.rx_mavlink1 += 1
             elif frame[2] & _SIGNED:
                 stats.rx_bad_signature += 1
+                stats.rx_replayed += self.mav.replayed
             else:
                 stats.rx_unsigned_rejected += 1
             return True
         except Exception:
             stats.rx_other_errors += 1
             return False
-        if isinstance(msg, mavlink2.MAVLink_unknown):
-            stats.rx_unknown_id += 1
-            return False  # no CRC extra to check it with: rescan its bytes
         if frame[0] == _V1:
             stats.rx_mavlink1 += 1
             return True
         stats.rx_packets += 1
-        if source is not None:
+        if source is not None and (msg.get_signed() or not self.signing):
             self._peer = source
         self._log(frame)
         if self._callback is not None:

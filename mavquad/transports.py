@@ -77,6 +77,27 @@ def _os_error(action: str, where: str, exc: OSError) -> LinkError:
     return LinkError(f"cannot {action} {where}: {reason.lower()}")
 
 
+async def _resolve(host: str, port: int, family: int, kind: int) -> tuple:
+    """First address of host:port; LinkError if the name does not resolve."""
+    try:
+        infos = await asyncio.get_running_loop().getaddrinfo(host, port, family=family, type=kind)
+    except OSError as exc:
+        raise _os_error("resolve", host, exc) from None
+    return infos[0][4]
+
+
+def _check_reachable(family: int, target: tuple, where: str) -> None:
+    """LinkError now for a UDP target no packet could ever reach (no route, broadcast).
+
+    connect() on a UDP socket sends nothing: it only asks the kernel for a route.
+    """
+    with socket.socket(family, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.connect(target)
+        except OSError as exc:
+            raise _os_error("reach", where, exc) from None
+
+
 class Transport:
     """Common part: counts what cannot be sent in stats.tx_dropped_no_peer and stats.tx_errors."""
 
@@ -245,6 +266,9 @@ async def open_transport(
 ) -> UdpTransport | StreamTransport:
     """Bind, listen, open or start connecting to ep; raise LinkError if that cannot work.
 
+    A name that does not resolve, or a udpout target without a route, is such an error; a tcp
+    server that is not up yet is not (the client keeps trying).
+
     answer_senders makes a udpout also reply to whoever sends to it (ignored by other kinds).
     """
     loop = asyncio.get_running_loop()
@@ -252,11 +276,8 @@ async def open_transport(
         local, target = (ep.host, ep.port), None
         if ep.kind == "udpout":
             family = socket.AF_INET6 if ":" in ep.host else socket.AF_INET
-            try:
-                infos = await loop.getaddrinfo(ep.host, ep.port, family=family)
-            except OSError as exc:
-                raise _os_error("resolve", ep.host, exc) from None
-            target = infos[0][4]
+            target = await _resolve(ep.host, ep.port, family, socket.SOCK_DGRAM)
+            _check_reachable(family, target, f"{ep.host}:{ep.port}")
             local = ("::" if family == socket.AF_INET6 else "0.0.0.0", source_port or 0)
         udp = UdpTransport(feed, stats, target, answer_senders)
         try:
@@ -273,6 +294,7 @@ async def open_transport(
             raise _os_error("bind", f"{ep.host}:{ep.port}", exc) from None
         streams.local_address = streams.server.sockets[0].getsockname()
     elif ep.kind == "tcp":
+        await _resolve(ep.host, ep.port, 0, socket.SOCK_STREAM)  # a bad name fails now, not later
         streams.task = asyncio.create_task(streams.keep_connected(ep.host, ep.port))
     else:
         await streams.open_serial(ep.host, ep.baud)

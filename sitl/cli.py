@@ -12,6 +12,7 @@ import logging
 import signal
 import sys
 
+from mavquad.signing import load_key
 from mavquad.vehicle import VehicleError, load_vehicle
 from sitl.config import TABLE_FLAG_HELP, TABLE_FLAGS, build_config, option_fields, read_toml
 from sitl.server import SitlServer
@@ -75,7 +76,8 @@ def main(argv=None) -> int:
             format="%(asctime)s %(levelname)s %(name)s: %(message)s",
             stream=sys.stderr,
         )
-        server = SitlServer(config, load_vehicle(config.vehicle))
+        key = load_key(config.signing_key) if config.signing_key else None
+        server = SitlServer(config, load_vehicle(config.vehicle), signing_key=key)
         return asyncio.run(_serve(server))
     except (VehicleError, ValueError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)

@@ -60,6 +60,10 @@ class Commander:
             self._enter(Mode.EXTERNAL, t_s)
         return self.armed and self.mode == Mode.EXTERNAL
 
+    def expire_stream(self) -> None:
+        """Forget the last setpoint: the stream counts as lost from now (lockstep's wall watch)."""
+        self._last_setpoint_s = None
+
     def stream_fresh(self, t_s: float) -> bool:
         """A setpoint arrived within the failsafe timeout."""
         last = self._last_setpoint_s
@@ -148,7 +152,8 @@ class Commander:
         if mode == Mode.EXTERNAL and not self.stream_fresh(t_s):
             self.failsafe = self.resumable = True
             self._enter(Mode.LAND if on_ground else Mode.HOLD, t_s)
-            self._say(CRITICAL, "Failsafe: setpoint stream lost, holding position")
+            action = "landing" if on_ground else "holding position"
+            self._say(CRITICAL, f"Failsafe: setpoint stream lost, {action}")
         elif mode == Mode.IDLE:
             if not on_ground:
                 if not self.profile.idle_holds_in_air:

@@ -3,6 +3,8 @@
 A handler returns a Reply: the MAV_RESULT for COMMAND_ACK, an optional STATUSTEXT explaining a
 refusal, and messages to send after the ACK (REQUEST_MESSAGE's answer). Unknown commands are
 UNSUPPORTED; known ones with unusable parameters DENIED; refused for now TEMPORARILY_REJECTED.
+A refusal caused by a bad value names its kind (nan: not finite, range: outside what is valid)
+for the server's counters.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
 DENIED = mavlink2.MAV_RESULT_DENIED
 UNSUPPORTED = mavlink2.MAV_RESULT_UNSUPPORTED
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: arm/disarm without checks
+MAX_TAKEOFF_HEIGHT_M = 500.0  # NAV_TAKEOFF targets higher above home are refused, not flown
 _RELATIVE_FRAMES = (
     mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT,
     mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
@@ -51,10 +54,16 @@ class Reply:
     text: str | None = None
     then_send: list[MAVLink_message] = field(default_factory=list)
     notify: bool = True  # text goes out as STATUSTEXT (else only to the debug log)
+    kind: str | None = None  # "nan" or "range" when a parameter value was the reason
 
 
 def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
+
+
+def _bad(value: float) -> str:
+    """The counter kind of an unusable parameter value."""
+    return "range" if math.isfinite(value) else "nan"
 
 
 class CommandHandler:
@@ -99,12 +108,15 @@ class CommandHandler:
     def _set_message_interval(self, cmd: Command, link: str) -> Reply:
         msg_id, interval_us = self._message_id(cmd.params[0]), cmd.params[1]
         schedule = self.schedule_of(link)
-        if msg_id is None or not schedule.knows(msg_id):
-            text = f"SET_MESSAGE_INTERVAL: message {cmd.params[0]:g} not streamed"
+        if msg_id is None:
+            text = f"SET_MESSAGE_INTERVAL: bad message id {cmd.params[0]:g}"
+            return Reply(DENIED, text, notify=False, kind=_bad(cmd.params[0]))
+        if not schedule.knows(msg_id):
+            text = f"SET_MESSAGE_INTERVAL: message {msg_id} not streamed"
             return Reply(DENIED, text, notify=False)
         if not _finite(interval_us) or interval_us < -1:
             text = f"SET_MESSAGE_INTERVAL: bad interval {interval_us:g} us"
-            return Reply(DENIED, text, notify=False)
+            return Reply(DENIED, text, notify=False, kind=_bad(interval_us))
         if self.lockstep and msg_id in TICK_MESSAGES:
             return Reply(DENIED, "SET_MESSAGE_INTERVAL: lockstep sends it every tick")
         schedule.set_interval_us(msg_id, interval_us)
@@ -125,8 +137,11 @@ class CommandHandler:
         if msg_id == mavlink2.MAVLINK_MSG_ID_MESSAGE_INTERVAL:
             msg = self._message_interval(self._message_id(cmd.params[1]), link)
             return Reply(ACCEPTED, then_send=[msg])
-        if msg_id is None or not self.telemetry.can_build(msg_id):
-            text = f"REQUEST_MESSAGE: message {cmd.params[0]:g} not available"
+        if msg_id is None:
+            text = f"REQUEST_MESSAGE: bad message id {cmd.params[0]:g}"
+            return Reply(DENIED, text, notify=False, kind=_bad(cmd.params[0]))
+        if not self.telemetry.can_build(msg_id):
+            text = f"REQUEST_MESSAGE: message {msg_id} not available"
             return Reply(DENIED, text, notify=False)
         return Reply(ACCEPTED, then_send=[self.telemetry.message(msg_id)])
 
@@ -144,12 +159,16 @@ class CommandHandler:
             return Reply(
                 *sim.commander.disarm(sim.time_s, sim.plant.on_ground, force == FORCE_MAGIC)
             )
-        return Reply(DENIED, f"ARM_DISARM: param1 must be 0 or 1, got {wanted:g}")
+        text = f"ARM_DISARM: param1 must be 0 or 1, got {wanted:g}"
+        return Reply(DENIED, text, kind=_bad(wanted))
 
     def _set_mode(self, cmd: Command, link: str) -> Reply:
         base_mode, main_mode, sub_mode = cmd.params[0], cmd.params[1], cmd.params[2]
         custom = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if not _finite(base_mode) or not int(base_mode) & custom:
+        if not _finite(base_mode, main_mode, sub_mode):
+            text = f"DO_SET_MODE: params not finite ({base_mode:g}, {main_mode:g}, {sub_mode:g})"
+            return Reply(DENIED, text, kind="nan")
+        if not int(base_mode) & custom:
             return Reply(UNSUPPORTED, "DO_SET_MODE: only custom modes are supported")
         mode = self.sim.profile.mode_from_command(main_mode, sub_mode)
         if mode is None:
@@ -166,13 +185,17 @@ class CommandHandler:
     def _takeoff(self, cmd: Command, link: str) -> Reply:
         """param7: NaN = default height; COMMAND_INT z in its frame; COMMAND_LONG per profile."""
         altitude = cmd.params[6]
-        if not _finite(altitude):
+        if math.isnan(altitude):
             return self._climb_by(self.sim.config.takeoff_altitude_m)
         if cmd.frame is None:
             amsl = self.sim.profile.takeoff_param7_amsl
         else:
             amsl = cmd.frame not in _RELATIVE_FRAMES
-        return self._climb_to(self.sim.config.home_alt_m - altitude if amsl else -altitude)
+        height_m = altitude - self.sim.config.home_alt_m if amsl else altitude
+        if not _finite(height_m) or height_m > MAX_TAKEOFF_HEIGHT_M:
+            text = f"Takeoff denied: {height_m:g} m above home (at most {MAX_TAKEOFF_HEIGHT_M:g})"
+            return Reply(DENIED, text, kind=_bad(height_m))
+        return self._climb_to(-height_m)
 
     def _climb_by(self, height_m: float) -> Reply:
         return self._climb_to(self.sim.plant.x[2] - height_m)

@@ -77,6 +77,9 @@ class SitlConfig:
     tlog_dir: str = _opt("", "write offboard.tlog and gcs.tlog into this folder")
     log_level: str = _opt("info", "stderr log level: debug, info, warning, error")
     summary_period_s: float = _opt(10.0, "period of the counters summary log line")
+    stats_file: str = _opt("", "write state and counters as JSON here every second and at exit")
+    signing_key: str = _opt("", "MAVLink 2 signing key file (32 bytes or 64 hex digits, mode 600)")
+    allow_setup_signing: bool = _opt(False, "accept a signed SETUP_SIGNING that changes the key")
     wind: dict = field(default_factory=dict, metadata={"table": True})
     noise: dict = field(default_factory=dict, metadata={"table": True})
 
@@ -118,6 +121,8 @@ class SitlConfig:
             raise ValueError("physics_rate_hz must be >= autopilot_rate_hz and >= rate_hz")
         if self.autopilot_rate_hz < self.position_loop_rate_hz:
             raise ValueError("autopilot_rate_hz must be >= position_loop_rate_hz")
+        if self.allow_setup_signing and not self.signing_key:
+            raise ValueError("allow_setup_signing needs signing_key (a key to sign it with)")
         for name in ("offboard_source_port", "gcs_source_port", "seed"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:

@@ -1,33 +1,55 @@
-"""Counts of input the SITL refused or ignored, by kind, for the log and for STATUSTEXT."""
+"""Counts of what the SITL accepted, rejected (by what and why) or failed at, for logs and JSON."""
 
 from __future__ import annotations
 
-REJECTED = "rejected_"  # prefix of the kinds a pilot is told about (bad setpoints)
+LABELS = {"setpoint": "setpoints", "command": "commands", "setup_signing": "SETUP_SIGNING"}
 
 
 class Counters:
-    """A dict of kind -> count that remembers what was last reported."""
+    """accepted: what -> count; rejected: what -> kind -> count; events: name -> count.
+
+    `what` is "setpoint", "command" or "setup_signing"; kinds say why, e.g. nan, range,
+    quaternion, other_target, unsupported, denied.
+    """
 
     def __init__(self) -> None:
-        self.counts: dict[str, int] = {}
-        self._reported: dict[str, int] = {}
+        self.accepted: dict[str, int] = {}
+        self.rejected: dict[str, dict[str, int]] = {}
+        self.events: dict[str, int] = {}
 
-    def add(self, kind: str) -> None:
-        self.counts[kind] = self.counts.get(kind, 0) + 1
+    def accept(self, what: str) -> None:
+        self.accepted[what] = self.accepted.get(what, 0) + 1
 
-    def rejected(self) -> dict[str, int]:
-        return {k: v for k, v in self.counts.items() if k.startswith(REJECTED)}
+    def reject(self, what: str, kind: str) -> None:
+        kinds = self.rejected.setdefault(what, {})
+        kinds[kind] = kinds.get(kind, 0) + 1
 
-    def rejected_changed(self) -> bool:
-        return self.rejected() != self._reported
+    def add(self, event: str) -> None:
+        self.events[event] = self.events.get(event, 0) + 1
 
-    def rejected_text(self) -> str:
-        """e.g. 'Rejected setpoints: nan=2 range=1' (marks them reported)."""
-        self._reported = self.rejected()
-        items = " ".join(
-            f"{k.removeprefix(REJECTED)}={v}" for k, v in sorted(self._reported.items())
-        )
-        return f"Rejected setpoints: {items}"
+    def rejection_lines(self) -> dict[str, str]:
+        """One text per `what`, e.g. {'setpoint': 'Rejected setpoints: nan=2 range=1'}."""
+        return {
+            what: f"Rejected {LABELS.get(what, what)}: {pairs(kinds)}"
+            for what, kinds in sorted(self.rejected.items())
+        }
 
     def summary(self) -> str:
-        return " ".join(f"{k}={v}" for k, v in sorted(self.counts.items())) or "none"
+        """One line for the log: accepted, rejected by kind, events."""
+        parts = [f"accepted {pairs(self.accepted)}"] if self.accepted else []
+        parts += [f"{what} {pairs(kinds)}" for what, kinds in sorted(self.rejected.items())]
+        if self.events:
+            parts.append(pairs(self.events))
+        return " | ".join(parts) or "none"
+
+    def as_dict(self) -> dict:
+        return {
+            "accepted": dict(self.accepted),
+            "rejected": {what: dict(kinds) for what, kinds in self.rejected.items()},
+            "events": dict(self.events),
+        }
+
+
+def pairs(counts: dict[str, int]) -> str:
+    """'a=1 b=2', sorted by name."""
+    return " ".join(f"{k}={v}" for k, v in sorted(counts.items()))

@@ -29,6 +29,11 @@ def _px4(main_mode: int, sub_mode: int = 0) -> int:
     return main_mode << 16 | sub_mode << 24
 
 
+def _px4_params(custom_mode: int) -> tuple[float, float]:
+    """DO_SET_MODE param2, param3 (main mode, sub mode) for a PX4 custom_mode (from SET_MODE)."""
+    return float(custom_mode >> 16 & 0xFF), float(custom_mode >> 24 & 0xFF)
+
+
 def _px4_requested(param2: float, param3: float) -> int:
     """custom_mode a PX4 DO_SET_MODE asks for (POSCTL and OFFBOARD ignore the sub-mode)."""
     main_mode = int(param2)
@@ -53,6 +58,7 @@ class Profile:
     setpoints_take_over: bool  # generic: setpoints enter EXTERNAL by themselves when armed
     idle_holds_in_air: bool  # px4: POSCTL without sticks holds position
     requested_custom_mode: Callable[[float, float], int]  # DO_SET_MODE param2, param3 ->
+    set_mode_params: Callable[[int], tuple[float, float]]  # SET_MODE custom_mode -> param2, 3
     takeoff_param7_amsl: bool  # NAV_TAKEOFF param7: AMSL (PX4) or above home (as ArduPilot)
 
     def custom_mode(self, mode: Mode) -> int:
@@ -86,6 +92,7 @@ GENERIC = Profile(
     setpoints_take_over=True,
     idle_holds_in_air=False,
     requested_custom_mode=lambda param2, _param3: int(param2),
+    set_mode_params=lambda custom_mode: (float(custom_mode), 0.0),
     takeoff_param7_amsl=False,  # MAVSDK sends the height above home to non-PX4 autopilots
 )
 
@@ -111,6 +118,7 @@ PX4 = Profile(
     setpoints_take_over=False,
     idle_holds_in_air=True,
     requested_custom_mode=_px4_requested,
+    set_mode_params=_px4_params,
     takeoff_param7_amsl=True,
 )
 

@@ -4,7 +4,8 @@ Real time: physics runs in whole steps up to "now" of a monotonic clock (scaled 
 factor) whenever the loop wakes for the next telemetry sample, and before any setpoint or
 command is applied, so a setpoint acts from the instant it arrived. Lockstep: see
 docs/PROTOCOL.md; time advances one control period per setpoint that echoes the last tick.
-Status streams (HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE) and housekeeping run on wall time.
+Status streams (HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE), the counters' STATUSTEXT, the
+stats file and housekeeping run on wall time. What arrives is handled by sitl.inbox.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import contextlib
 import functools
 import logging
 import math
+import os
 import time
 from pathlib import Path
 
@@ -22,11 +24,12 @@ from pymavlink.dialects.v20 import common as mavlink2
 from mavquad.link import LinkError, MavLink
 from mavquad.transports import parse_url
 from mavquad.vehicle import Vehicle
-from sitl.commands import Command, CommandHandler
+from sitl.commands import CommandHandler
 from sitl.config import SitlConfig
 from sitl.counters import Counters
+from sitl.inbox import COMPONENT_ID, SYSTEM_ID, Inbox
 from sitl.profiles import PROFILES
-from sitl.setpoints import SetpointError, actuator_setpoint, attitude_setpoint
+from sitl.report import ChangedLines, link_rejection_line, link_rejections, write_json
 from sitl.simulator import Simulator
 from sitl.telemetry import (
     SIM,
@@ -40,31 +43,24 @@ from sitl.telemetry import (
 
 logger = logging.getLogger("sitl")
 
-SYSTEM_ID, COMPONENT_ID = 1, 1
-MAX_SLEEP_S = 0.02  # the real-time loop wakes at least this often
+MAX_SLEEP_S = 0.01  # the real-time loop wakes at least this often (the failsafe's latency)
 MAX_LAG_S = 0.25  # simulated time this far behind the clock slips instead of catching up
-COUNTERS_TEXT_PERIOD_S = 1.0  # at most one counters STATUSTEXT per this
+COUNTERS_TEXT_PERIOD_S = 1.0  # at most one round of counters STATUSTEXT per this
+STATS_PERIOD_S = 1.0  # the stats file is rewritten this often
 CPU_WINDOW_S = 1.0  # SYS_STATUS load is the CPU share over this window
-_LINK_ERRORS = (
-    "rx_bad_crc",
-    "rx_bad_signature",
-    "rx_unsigned_rejected",
-    "rx_mavlink1",
-    "rx_unknown_id",
-    "rx_other_errors",
-    "tx_errors",
-)
-
-
-def _addressed_to_us(msg) -> bool:
-    """Target system and component are ours or broadcast (0)."""
-    return msg.target_system in (0, SYSTEM_ID) and msg.target_component in (0, COMPONENT_ID)
+UNSIGNED_ACCEPTED = (mavlink2.MAVLINK_MSG_ID_RADIO_STATUS,)  # with a key, as PX4 and ArduPilot
 
 
 class SitlServer:
-    """The vehicle, its links and its clocks; `await run(stop)` serves until stop is set."""
+    """The vehicle, its links and its clocks; `await run(stop)` serves until stop is set.
 
-    def __init__(self, config: SitlConfig, vehicle: Vehicle) -> None:
+    signing_key (32 bytes) makes every link sign what it sends and drop what is not signed
+    with it, except RADIO_STATUS; it is kept here only, never in the config or a log.
+    """
+
+    def __init__(
+        self, config: SitlConfig, vehicle: Vehicle, signing_key: bytes | None = None
+    ) -> None:
         self.config = config
         self.profile = PROFILES[config.profile]
         self.sim = Simulator(config, vehicle, self.profile)
@@ -75,29 +71,34 @@ class SitlServer:
         self.commands = CommandHandler(
             self.sim, self.telemetry, self.schedules.__getitem__, config.lockstep
         )
+        self.inbox = Inbox(self)
         self.overruns = 0
+        self._signing_key = signing_key
         self._steps_per_tick = max(1, round(config.physics_rate_hz / config.rate_hz))
         self._steps_per_wall_s = config.physics_rate_hz * config.speed_factor
         self._clock_base = (time.monotonic(), 0)  # (wall s, simulated steps) in real time
         self._tick_ms: int | None = None  # lockstep: time_boot_ms of the last tick sent
         self._tick_wall = 0.0
         self._free_running = False
-        self._woken: asyncio.Event | None = None
+        self._setpoint_wall: float | None = None  # lockstep: wall time of the last valid setpoint
+        self._woken = asyncio.Event()
         self._status: tuple | None = None  # last (base_mode, custom_mode, system_status) sent
         self._statustext_id = 0
-        self._counters_text_wall = -math.inf
-        self._peers: set[tuple[str, int, int]] = set()
-        self._cpu_mark = (time.monotonic(), time.process_time())
+        self._counter_texts = ChangedLines(COUNTERS_TEXT_PERIOD_S)
+        self._started = time.monotonic()
+        self._cpu_mark = (self._started, time.process_time())
         self._summary_mark = self._cpu_mark
-        self._handlers = {
-            "HEARTBEAT": self._on_heartbeat,
-            "COMMAND_LONG": self._on_command,
-            "COMMAND_INT": self._on_command,
-            "SET_ACTUATOR_CONTROL_TARGET": self._on_setpoint,
-            "SET_ATTITUDE_TARGET": self._on_setpoint,
-            "TIMESYNC": self._on_timesync,
-            "PING": self._on_ping,
-        }
+        self._stats_failed = False
+
+    @property
+    def signing(self) -> bool:
+        return self._signing_key is not None
+
+    def change_signing_key(self, key: bytes, initial_timestamp: int) -> None:
+        """SETUP_SIGNING: every link signs and verifies with key from now on."""
+        self._signing_key = key
+        for link in self.links.values():
+            link.change_signing_key(key, initial_timestamp)
 
     # --- life cycle --------------------------------------------------------------------------
 
@@ -109,8 +110,9 @@ class SitlServer:
             ("gcs", c.gcs, c.gcs_source_port),
         )
         rates = default_rates_hz(c)
+        opened = []  # logged once all are open: a failing link must be the only output
         try:
-            for name, url, source_port in specs:
+            for link_id, (name, url, source_port) in enumerate(specs):
                 if url.strip().lower() == "none":
                     continue
                 try:
@@ -121,20 +123,26 @@ class SitlServer:
                         SYSTEM_ID,
                         COMPONENT_ID,
                         tlog_path=tlog,
+                        signing_key=self._signing_key,
+                        accept_unsigned=UNSIGNED_ACCEPTED.__contains__,
                         source_port=source_port if udpout else None,
                         answer_senders=True,
+                        signing_link_id=link_id,
                     )
                 except LinkError as exc:
                     raise LinkError(f"{name} link: {exc}") from None
-                link.on_message(functools.partial(self._dispatch, name))
+                link.on_message(functools.partial(self.inbox.dispatch, name))
                 self.links[name] = link
                 self.schedules[name] = Schedule(rates, c.physics_rate_hz)
-                logger.info("%s link %s (local %s)", name, url, link.local_address)
+                signed = ", signed" if link.signing else ""
+                opened.append(f"{name} link {url} (local {link.local_address}{signed})")
         except BaseException:
             await self.close()
             raise
         if not self.links:
             raise LinkError("no link to serve: both --offboard and --gcs are none")
+        for line in opened:
+            logger.info(line)
 
     async def close(self) -> None:
         for link in self.links.values():
@@ -144,23 +152,29 @@ class SitlServer:
     async def run(self, stop: asyncio.Event) -> None:
         """Open the links and serve until stop is set; a failing loop is re-raised."""
         if self.config.tlog_dir:
-            Path(self.config.tlog_dir).mkdir(parents=True, exist_ok=True)
+            try:
+                Path(self.config.tlog_dir).mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                folder = self.config.tlog_dir
+                raise ValueError(f"cannot create tlog folder {folder}: {_reason(exc)}") from None
+        self._write_stats_or_raise()  # before the links, so that a bad path is the only output
         await self.open_links()
-        self._woken = asyncio.Event()
+        self._write_stats()
         mode = "lockstep" if self.config.lockstep else f"real time x{self.config.speed_factor:g}"
         logger.info(
             "serving %s profile, vehicle %s, %s", self.profile.name, self.sim.vehicle.name, mode
         )
         physics = self._lockstep_loop() if self.config.lockstep else self._realtime_loop()
         tasks = [asyncio.create_task(physics), asyncio.create_task(self._wall_loop())]
-        stopper = asyncio.create_task(stop.wait())
+        tasks.append(asyncio.create_task(stop.wait()))
         try:
-            await asyncio.wait([stopper, *tasks], return_when=asyncio.FIRST_COMPLETED)
+            await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         finally:
-            for task in (stopper, *tasks):
+            for task in tasks:
                 task.cancel()
-            results = await asyncio.gather(stopper, *tasks, return_exceptions=True)
+            results = await asyncio.gather(*tasks, return_exceptions=True)
             self._log_summary()
+            self._write_stats(final=True)
             await self.close()
         for result in results:
             if isinstance(result, Exception):
@@ -168,17 +182,22 @@ class SitlServer:
 
     # --- clocks ------------------------------------------------------------------------------
 
-    def _steps_now(self) -> int:
-        """Physics steps the real-time clock has reached."""
+    def _steps_now(self) -> float:
+        """Physics steps (with the fraction of the next) the real-time clock has reached."""
         wall0, steps0 = self._clock_base
-        return steps0 + math.floor((time.monotonic() - wall0) * self._steps_per_wall_s)
+        return steps0 + (time.monotonic() - wall0) * self._steps_per_wall_s
 
-    def _catch_up(self) -> None:
+    def vehicle_time_ns(self) -> int:
+        """The vehicle's own clock, that of time_boot_ms, in ns (TIMESYNC's tc1)."""
+        steps = self.sim.steps if self.config.lockstep else max(self.sim.steps, self._steps_now())
+        return round(steps * 1e9 / self.config.physics_rate_hz)
+
+    def catch_up(self) -> None:
         """Real time: integrate up to now, sending each sample stream as it falls due."""
         if self.config.lockstep:
             return
         sim = self.sim
-        target = self._steps_now()
+        target = math.floor(self._steps_now())
         if (target - sim.steps) * sim.dt_s > MAX_LAG_S:
             self.overruns += 1
             if self.overruns == 1 or self.overruns % 100 == 0:
@@ -193,7 +212,7 @@ class SitlServer:
             if sim.steps >= target:
                 break
             sim.advance_steps(int(min(target, due_at)) - sim.steps)
-        self._flush_events()
+        self.flush_events()
 
     def _next_sample_step(self) -> float:
         return min((s.next_due(SIM) for s in self.schedules.values()), default=math.inf)
@@ -201,23 +220,31 @@ class SitlServer:
     async def _realtime_loop(self) -> None:
         self._clock_base = (time.monotonic(), self.sim.steps)
         while True:
-            self._catch_up()
+            self.catch_up()
             wait_s = (self._next_sample_step() - self._steps_now()) / self._steps_per_wall_s
             await asyncio.sleep(min(MAX_SLEEP_S, max(0.0, wait_s)))
 
     async def _lockstep_loop(self) -> None:
-        """Tick on echoes; without one for lockstep_timeout_s, tick in real time until one comes."""
+        """Tick on echoes; without one for lockstep_timeout_s, tick in real time until one comes.
+
+        The setpoint stream's age is also watched on the wall clock, so that the failsafe
+        reacts failsafe_timeout_s after the last setpoint even while simulated time stands still.
+        """
         period_s = self._steps_per_tick * self.sim.dt_s / self.config.speed_factor
         self._send_tick()
         while True:
+            self._expire_stale_stream()
             wait_for = period_s if self._free_running else self.config.lockstep_timeout_s
             deadline = self._tick_wall + wait_for
-            if (left := deadline - time.monotonic()) > 0:
+            wake = min(deadline, self._stream_deadline())
+            if (left := wake - time.monotonic()) > 0:
                 self._woken.clear()
                 with contextlib.suppress(TimeoutError):
                     async with asyncio.timeout(left):
                         await self._woken.wait()
                 continue
+            if time.monotonic() < deadline:
+                continue  # the stream deadline passed: expired at the top of the loop
             if not self._free_running:
                 logger.warning(
                     "lockstep: no setpoint echoed time_boot_ms %d for %.1f s: running in real time",
@@ -230,14 +257,33 @@ class SitlServer:
             if time.monotonic() - deadline < MAX_LAG_S:
                 self._tick_wall = deadline  # keep the real-time cadence through short stalls
 
-    def _lockstep_echo(self) -> None:
-        """A setpoint echoed the last tick: integrate one control period and send the next."""
+    def _stream_deadline(self) -> float:
+        """Lockstep: wall time at which the setpoint stream counts as lost (inf: not streaming)."""
+        if self._setpoint_wall is None:
+            return math.inf
+        return self._setpoint_wall + self.config.failsafe_timeout_s
+
+    def _expire_stale_stream(self) -> None:
+        if time.monotonic() >= self._stream_deadline():
+            self._setpoint_wall = None
+            self.sim.expire_setpoints()
+            self.flush_events()
+
+    def setpoint_applied(self, echo_ms: int) -> None:
+        """A valid setpoint was handed to the simulator; in lockstep it may advance time."""
+        if not self.config.lockstep:
+            self.flush_events()
+            return
+        self._setpoint_wall = time.monotonic()
+        self._woken.set()  # the loop recomputes when the stream would count as lost
+        if echo_ms != self._tick_ms:
+            self.flush_events()
+            return
         if self._free_running:
             logger.info("lockstep: echoes are back")
         self._free_running = False
         self.sim.advance_steps(self._steps_per_tick)
         self._send_tick()
-        self._woken.set()
 
     # --- sending -----------------------------------------------------------------------------
 
@@ -269,21 +315,21 @@ class SitlServer:
         self._send_samples(skip=TICK_MESSAGES)
         self._tick_ms = self.sim.time_boot_ms
         self._tick_wall = time.monotonic()
-        self._flush_events()
+        self.flush_events()
 
-    def _statustext(self, severity: int, text: str) -> None:
+    def statustext(self, severity: int, text: str) -> None:
         """Send text on every link; long texts go out as numbered chunks."""
         self._statustext_id = self._statustext_id % 65535 + 1
         for msg in statustext_messages(severity, text, self._statustext_id):
             self._broadcast(msg)
 
-    def _flush_events(self) -> None:
+    def flush_events(self) -> None:
         """Announce the commander's decisions, and send a HEARTBEAT at once when state changed."""
         commander = self.sim.commander
         for severity, text in commander.messages:
             level = logging.WARNING if severity <= mavlink2.MAV_SEVERITY_WARNING else logging.INFO
             logger.log(level, text)
-            self._statustext(severity, text)
+            self.statustext(severity, text)
         commander.messages.clear()
         heartbeat = self.telemetry.heartbeat()
         status = (heartbeat.base_mode, heartbeat.custom_mode, heartbeat.system_status)
@@ -292,8 +338,9 @@ class SitlServer:
             self._broadcast(heartbeat)
 
     async def _wall_loop(self) -> None:
-        """Status streams on wall time, CPU share, counters STATUSTEXT and the summary line."""
+        """Status streams on wall time, CPU share, counters STATUSTEXT, stats file, summary."""
         summary_next = time.monotonic() + self.config.summary_period_s
+        stats_next = time.monotonic() + STATS_PERIOD_S
         while True:
             now = time.monotonic()
             for name, link in self.links.items():
@@ -302,14 +349,12 @@ class SitlServer:
             if now - self._cpu_mark[0] >= CPU_WINDOW_S:
                 self.telemetry.cpu_share = self._cpu_share(self._cpu_mark)
                 self._cpu_mark = (now, time.process_time())
-            if (
-                self.counters.rejected_changed()
-                and now - self._counters_text_wall >= COUNTERS_TEXT_PERIOD_S
-            ):
-                self._counters_text_wall = now
-                text = self.counters.rejected_text()
+            for text in self._counter_texts.due(now, self._rejection_lines()):
                 logger.warning(text)
-                self._statustext(mavlink2.MAV_SEVERITY_WARNING, text)
+                self.statustext(mavlink2.MAV_SEVERITY_WARNING, text)
+            if now >= stats_next:
+                stats_next = now + STATS_PERIOD_S
+                self._write_stats()
             if now >= summary_next:
                 summary_next += self.config.summary_period_s
                 self._log_summary()
@@ -317,6 +362,16 @@ class SitlServer:
                 (s.next_due(WALL) for s in self.schedules.values()), default=now + MAX_SLEEP_S
             )
             await asyncio.sleep(min(0.1, max(0.005, next_due - time.monotonic())))
+
+    # --- what the vehicle tells about itself -------------------------------------------------
+
+    def _rejection_lines(self) -> dict[str, str]:
+        """The counters' summaries: one per kind of input refused, one per link that refused."""
+        lines = self.counters.rejection_lines()
+        for name, link in self.links.items():
+            if line := link_rejection_line(name, link.stats):
+                lines[f"link {name}"] = line
+        return lines
 
     @staticmethod
     def _cpu_share(mark: tuple[float, float]) -> float:
@@ -328,9 +383,9 @@ class SitlServer:
         sim, commander = self.sim, self.sim.commander
         links = []
         for name, link in self.links.items():
+            refused = " ".join(f"{k}={v}" for k, v in link_rejections(link.stats).items())
             stats = link.stats
-            errors = sum(getattr(stats, k) for k in _LINK_ERRORS)
-            links.append(f"{name} rx={stats.rx_packets} tx={stats.tx_packets} errors={errors}")
+            links.append(f"{name} rx={stats.rx_packets} tx={stats.tx_packets} {refused}".strip())
         logger.info(
             "t=%.1f s %s %s | %s | counters: %s | overruns=%d | cpu=%.1f%%",
             sim.time_s,
@@ -343,97 +398,50 @@ class SitlServer:
         )
         self._summary_mark = (time.monotonic(), time.process_time())
 
-    # --- receiving ---------------------------------------------------------------------------
+    def stats(self, final: bool = False) -> dict:
+        """State and every counter, as written to --stats-file (docs/PROTOCOL.md)."""
+        commander = self.sim.commander
+        return {
+            "pid": os.getpid(),
+            "final": final,
+            "wall_time_s": time.time(),
+            "uptime_s": time.monotonic() - self._started,
+            "time_boot_ms": self.sim.time_boot_ms,
+            "profile": self.profile.name,
+            "lockstep": self.config.lockstep,
+            "armed": commander.armed,
+            "mode": self.profile.mode_names[commander.mode],
+            "failsafe": commander.failsafe,
+            "system_status": commander.system_status,
+            "signing": self.signing,
+            **self.counters.as_dict(),
+            "links": {name: link.stats.as_dict() for name, link in self.links.items()},
+            "overruns": self.overruns,
+            "cpu_share": self.telemetry.cpu_share,
+        }
 
-    def _dispatch(self, link: str, msg) -> None:
-        """Route one good message; nothing a peer sends may stop the daemon."""
-        handler = self._handlers.get(msg.get_type())
-        if handler is None:
-            return
-        if msg.get_srcSystem() == SYSTEM_ID and msg.get_srcComponent() == COMPONENT_ID:
-            self.counters.add("ignored_own_identity")
+    def _write_stats_or_raise(self) -> None:
+        """The first write: an unusable --stats-file stops the daemon before it serves."""
+        try:
+            self._write_stats(raise_errors=True)
+        except OSError as exc:
+            path = self.config.stats_file
+            raise ValueError(f"cannot write stats file {path}: {_reason(exc)}") from None
+
+    def _write_stats(self, final: bool = False, raise_errors: bool = False) -> None:
+        if not self.config.stats_file:
             return
         try:
-            handler(link, msg)
-        except Exception as exc:
-            self.counters.add("handler_errors")
-            logger.error("handling %s from %s failed: %r", msg.get_type(), link, exc)
-            logger.debug("handler failure", exc_info=True)
+            write_json(self.config.stats_file, self.stats(final))
+            self._stats_failed = False
+        except OSError as exc:
+            if raise_errors:
+                raise
+            if not self._stats_failed:  # say it once, not every second
+                logger.error("cannot write stats file %s: %s", self.config.stats_file, exc)
+            self._stats_failed = True
 
-    def _on_heartbeat(self, link: str, msg) -> None:
-        peer = (link, msg.get_srcSystem(), msg.get_srcComponent())
-        if peer not in self._peers:
-            self._peers.add(peer)
-            logger.info(
-                "%s link: peer %d/%d (type %d, autopilot %d) from %s",
-                link,
-                peer[1],
-                peer[2],
-                msg.type,
-                msg.autopilot,
-                self.links[link].peer,
-            )
 
-    def _on_timesync(self, link: str, msg) -> None:
-        if msg.tc1 == 0:
-            now_ns = self.sim.steps * round(self.sim.dt_s * 1e9)
-            self.links[link].send(mavlink2.MAVLink_timesync_message(now_ns, msg.ts1))
-
-    def _on_ping(self, link: str, msg) -> None:
-        """Answer a PING request (target 0/0) as PX4 does; MAVSDK measures latency with it."""
-        if msg.target_system == 0 and msg.target_component == 0:
-            reply = mavlink2.MAVLink_ping_message(
-                msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()
-            )
-            self.links[link].send(reply)
-
-    def _on_command(self, link: str, msg) -> None:
-        if not _addressed_to_us(msg):
-            self.counters.add("ignored_command_for_other")
-            return
-        cmd = Command.from_message(msg)
-        self._catch_up()
-        reply = self.commands.handle(cmd, link)
-        if not self.commands.supports(cmd.command):
-            self.counters.add("unsupported_command")
-            logger.debug("unsupported command %d from %s", cmd.command, link)
-        ack = mavlink2.MAVLink_command_ack_message(
-            cmd.command, reply.result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
-        )
-        self.links[link].send(ack)
-        if reply.text:
-            if reply.notify:
-                logger.warning("command %d from %s: %s", cmd.command, link, reply.text)
-                self._statustext(mavlink2.MAV_SEVERITY_WARNING, reply.text)
-            else:
-                logger.debug("command %d from %s: %s", cmd.command, link, reply.text)
-        for answer in reply.then_send:
-            self.links[link].send(answer)
-        self._flush_events()
-
-    def _on_setpoint(self, link: str, msg) -> None:
-        if not _addressed_to_us(msg):
-            self.counters.add("ignored_setpoint_for_other")
-            return
-        kind = msg.get_type()
-        if kind != self.profile.setpoint_message:
-            self.counters.add("rejected_unsupported_by_profile")
-            return
-        actuator = kind == "SET_ACTUATOR_CONTROL_TARGET"
-        try:
-            sp = actuator_setpoint(msg) if actuator else attitude_setpoint(msg)
-        except SetpointError as exc:
-            self.counters.add(f"rejected_{exc.kind}")
-            logger.debug("%s from %s rejected: %s", kind, link, exc)
-            return
-        self._catch_up()
-        if actuator:
-            self.sim.actuator_setpoint(sp)
-            echo_ms = sp.time_usec // 1000
-        else:
-            self.sim.attitude_setpoint(sp)
-            echo_ms = sp.time_boot_ms
-        if self.config.lockstep and echo_ms == self._tick_ms:
-            self._lockstep_echo()
-        else:
-            self._flush_events()
+def _reason(exc: OSError) -> str:
+    """'no such file or directory', from an OSError."""
+    return (exc.strerror or str(exc)).lower()

@@ -122,6 +122,11 @@ class Simulator:
         self._attitude_sp = sp
         return self.commander.on_setpoint(self.time_s)
 
+    def expire_setpoints(self) -> None:
+        """The setpoint stream is lost now: let the commander react without waiting for time."""
+        self.commander.expire_stream()
+        self.commander.update(self.time_s, self.plant.on_ground, self.plant.x[2])
+
     # --- what the vehicle reports ------------------------------------------------------------
 
     def sample(self) -> Sample:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import socket
@@ -13,6 +14,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink2
 
 ROOT = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 15.0  # first HEARTBEAT; imports alone take ~0.5 s on an idle machine
@@ -55,6 +57,10 @@ class Client:
                 self.history.append(msg)
             msg = self.conn.recv_match(blocking=False)
 
+    def drain(self) -> None:
+        """Receive what is queued now: a full socket would drop the answer to what we send next."""
+        self.pump(0.0)
+
     def mark(self) -> int:
         return len(self.history)
 
@@ -71,7 +77,7 @@ class Client:
 
         every, if given, is called every every_s seconds while waiting (to stream setpoints).
         """
-        index = self.mark() if since is None else since
+        start = index = self.mark() if since is None else since
         deadline = time.monotonic() + timeout
         next_call = time.monotonic()
         while True:
@@ -81,29 +87,107 @@ class Client:
             index = len(self.history)
             now = time.monotonic()
             if now >= deadline:
-                raise AssertionError(f"no {msg_type} met the condition within {timeout} s")
+                seen = sorted({m.get_type() for m in self.history[start:]})
+                raise AssertionError(
+                    f"no {msg_type} met the condition within {timeout} s (received: {seen})"
+                )
             if every is not None and now >= next_call:
                 every()
                 next_call = now + every_s
             wait_s = min(deadline, next_call if every else deadline) - now
             self.pump(min(0.1, wait_s))
 
-    def collect(self, duration_s: float, every: Callable[[], None] | None = None) -> list:
-        """Every message received during duration_s seconds."""
+    def collect(
+        self, duration_s: float, every: Callable[[], None] | None = None, every_s: float = 0.02
+    ) -> list:
+        """Every message received during duration_s seconds (calling every meanwhile)."""
         start = self.mark()
         with contextlib.suppress(AssertionError):
-            self.wait("NEVER", timeout=duration_s, every=every)
+            self.wait("NEVER", timeout=duration_s, every=every, every_s=every_s)
         return self.history[start:]
 
     def command(self, command: int, *params: float, target_system: int = 1, timeout=3.0):
         """Send a COMMAND_LONG (params padded to 7) and return its COMMAND_ACK."""
         padded = [*params, *[0.0] * (7 - len(params))]
+        self.drain()
         since = self.mark()
         self.mav.command_long_send(target_system, 1, command, 0, *padded)
         return self.wait("COMMAND_ACK", lambda m: m.command == command, timeout, since)
 
     def close(self) -> None:
         self.conn.close()
+
+
+def signing_now() -> int:
+    """MAVLink signing time now: 10 us units since 2015-01-01."""
+    return (time.time_ns() // 1000 - 1420070400 * 1_000_000) // 10
+
+
+class Sender:
+    """A raw UDP socket with its own codec, as any other radio in range: packs and sends.
+
+    With key, packets are signed (link_id 0, timestamps from now); `packet()` returns the
+    bytes so a test can replay them.
+    """
+
+    def __init__(
+        self, address: tuple, key: bytes | None = None, system: int = 255, component: int = 191
+    ) -> None:
+        self.address = address
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.mav = mavlink2.MAVLink(None, system, component)
+        if key is not None:
+            self.mav.signing.secret_key, self.mav.signing.sign_outgoing = key, True
+            self.mav.signing.timestamp = signing_now()
+
+    def packet(self, msg) -> bytes:
+        return msg.pack(self.mav)
+
+    def send(self, msg) -> bytes:
+        data = self.packet(msg)
+        self.sock.sendto(data, self.address)
+        return data
+
+    def send_raw(self, data: bytes) -> None:
+        self.sock.sendto(data, self.address)
+
+    def command(self, command: int, *params: float) -> bytes:
+        padded = [*params, *[0.0] * (7 - len(params))]
+        return self.send(self.mav.command_long_encode(1, 1, command, 0, *padded))
+
+    def actuator(self, thrust: float, roll: float = 0.0, time_usec: int = 0) -> bytes:
+        controls = [roll, 0.0, 0.0, thrust, 0.0, 0.0, 0.0, 0.0]
+        return self.send(self.mav.set_actuator_control_target_encode(time_usec, 0, 1, 1, controls))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def read_stats(path: Path) -> dict | None:
+    """The SITL's --stats-file, or None before its first write."""
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+
+
+def wait_stats(
+    path: Path, condition: Callable[[dict], bool], client: Client, timeout: float = 5.0
+) -> dict:
+    """The first stats snapshot meeting condition (the file is rewritten every second).
+
+    The client keeps receiving meanwhile: a socket nobody reads overflows within a second of
+    telemetry, and the kernel then drops what the test waits for next.
+    """
+    deadline = time.monotonic() + timeout
+    while True:
+        stats = read_stats(path)
+        if stats is not None and condition(stats):
+            return stats
+        if time.monotonic() >= deadline:
+            raise AssertionError(f"stats never met the condition within {timeout} s: {stats}")
+        client.pump(0.05)
 
 
 class Sitl:

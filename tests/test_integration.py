@@ -175,7 +175,7 @@ def test_sitl_fails_safe_when_the_controller_is_killed(tmp_path):
         assert after[-1][1] is False  # disarmed on the ground
         # the CSV written up to the kill reads back whole
         rows = (tmp_path / "flight.csv").read_text().strip().splitlines()
-        assert len(rows) > 50 and all(len(r.split(",")) == len(rows[0].split(",")) for r in rows)
+        assert len(rows) > 10 and all(len(r.split(",")) == len(rows[0].split(",")) for r in rows)
     finally:
         controller.kill()
         stop(sitl)

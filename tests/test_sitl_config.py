@@ -10,6 +10,7 @@ import pytest
 from sitl.cli import build_parser
 from sitl.config import SitlConfig, build_config, read_toml
 from sitl.counters import Counters
+from sitl.report import ChangedLines, Throttle
 from sitl.setpoints import SetpointError, actuator_setpoint, attitude_setpoint
 from sitl.simulator import build_noise, build_wind
 from sitl.telemetry import EARTH_RADIUS_M, SIM, WALL, Schedule, ned_to_global, statustext_messages
@@ -177,13 +178,29 @@ def test_flat_earth_conversion():
     assert lon - 8.0 == pytest.approx(2 * math.degrees(100.0 / EARTH_RADIUS_M))
 
 
-def test_counters_report_rejections_once():
+def test_counters_by_what_and_kind():
     counters = Counters()
-    counters.add("ignored_command_for_other")
-    assert not counters.rejected_changed()
-    counters.add("rejected_nan")
-    counters.add("rejected_nan")
-    assert counters.rejected_changed()
-    assert counters.rejected_text() == "Rejected setpoints: nan=2"
-    assert not counters.rejected_changed()
-    assert counters.summary() == "ignored_command_for_other=1 rejected_nan=2"
+    counters.reject("command", "other_target")
+    counters.reject("setpoint", "nan")
+    counters.reject("setpoint", "nan")
+    counters.accept("setpoint")
+    counters.add("handler_errors")
+    assert counters.rejection_lines() == {
+        "command": "Rejected commands: other_target=1",
+        "setpoint": "Rejected setpoints: nan=2",
+    }
+    assert counters.summary() == (
+        "accepted setpoint=1 | command other_target=1 | setpoint nan=2 | handler_errors=1"
+    )
+    rejected = counters.as_dict()["rejected"]
+    assert rejected == {"command": {"other_target": 1}, "setpoint": {"nan": 2}}
+
+
+def test_changed_lines_are_due_once_per_period_and_throttle_counts():
+    lines = ChangedLines(1.0)
+    assert lines.due(0.0, {"a": "x=1"}) == ["x=1"]
+    assert lines.due(0.5, {"a": "x=2"}) == []  # too soon
+    assert lines.due(1.0, {"a": "x=2", "b": "y=1"}) == ["x=2", "y=1"]
+    assert lines.due(5.0, {"a": "x=2", "b": "y=1"}) == []  # nothing changed
+    throttle = Throttle(2, 1.0)
+    assert [throttle.allow(t) for t in (0.0, 0.1, 0.2, 1.0)] == [True, True, False, True]

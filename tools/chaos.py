@@ -290,7 +290,7 @@ def table(results: dict) -> str:
     )
     lines.append(f"\ncrashes: {results['crashes']}")
     lines.append(f"flood sent by kind: {json.dumps(sent.get('by_kind', {}))}")
-    lines.append(f"SITL rejected: {json.dumps(rejected.get('counters', rejected))}")
+    lines.append(f"SITL rejected: {json.dumps(rejected.get('rejected', {}))}")
     return "\n".join(lines)
 
 

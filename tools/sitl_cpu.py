@@ -1,16 +1,19 @@
 """Measure mavquad-sitl's CPU share and telemetry rates in real time, both links drained.
 
-    python tools/sitl_cpu.py [--seconds 20] [--stream-hz 100] [-- extra mavquad-sitl flags]
+    python tools/sitl_cpu.py [--seconds 20] [--stream-hz 100] [--flood-rate 20000]
+        [-- extra mavquad-sitl flags]
 
 Starts the SITL with its offboard and gcs links sent to two local sockets, optionally streams
 hover setpoints for the active profile at --stream-hz to the offboard link (arming it first),
-and prints the SITL's CPU time over wall time (of one core, from /proc) and the rate of each
-message per link.
+and prints the SITL's CPU time over wall time (of one core, from /proc), the rate of each
+message per link and the round trip of TIMESYNC requests sent at 10 Hz. --flood-rate runs
+tools/flood.py against the SITL's offboard port for the whole window.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import socket
 import subprocess
@@ -20,6 +23,8 @@ import time
 from pymavlink.dialects.v20 import common as mavlink2
 
 HOVER_THRUST = 0.4996  # default vehicle: weight / (4 x rotor max thrust)
+TIMESYNC_PERIOD_S = 0.1
+FLOOD = os.path.join(os.path.dirname(os.path.abspath(__file__)), "flood.py")
 
 
 def _cpu_s(pid: int) -> float:
@@ -39,6 +44,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--stream-hz", type=float, default=0.0, help="0: no setpoints")
+    parser.add_argument("--flood-rate", type=int, default=0, help="junk datagrams/s (0: none)")
     parser.add_argument("sitl_args", nargs="*", help="extra mavquad-sitl flags (after --)")
     args = parser.parse_args()
     offboard, gcs = _bound_socket(), _bound_socket()
@@ -74,9 +80,22 @@ def main() -> int:
         for sock in (offboard, gcs):  # what queued before the window does not count
             while _drain(sock) is not None:
                 pass
+        flood = None
+        if args.flood_rate > 0:
+            target = f"{sitl_address[0]}:{sitl_address[1]}"
+            flood_args = ["--rate", str(args.flood_rate), "--seconds", str(args.seconds)]
+            flood = subprocess.Popen(
+                [sys.executable, FLOOD, target, *flood_args, "--json"], stdout=subprocess.PIPE
+            )
+        round_trips_ms: list[float] = []
+        timesyncs = 0
         cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
-        next_setpoint = wall0
+        next_setpoint = next_timesync = wall0
         while (now := time.monotonic()) < wall0 + args.seconds:
+            if now >= next_timesync:
+                next_timesync += TIMESYNC_PERIOD_S
+                send(mav.timesync_encode(0, time.monotonic_ns()))
+                timesyncs += 1
             if args.stream_hz > 0 and now >= next_setpoint:
                 next_setpoint += 1.0 / args.stream_hz
                 if px4:
@@ -90,8 +109,11 @@ def main() -> int:
                     for msg in mav.parse_buffer(data) or []:
                         key = (link, msg.get_type())
                         counts[key] = counts.get(key, 0) + 1
+                        if link == 0 and key[1] == "TIMESYNC" and msg.tc1 != 0:
+                            round_trips_ms.append((time.monotonic_ns() - msg.ts1) / 1e6)
             time.sleep(0.002)
         cpu1, wall1 = _cpu_s(proc.pid), time.monotonic()
+        flooded = json.loads(flood.communicate(timeout=30)[0]) if flood else None
     finally:
         proc.terminate()
         proc.wait(10)
@@ -100,6 +122,15 @@ def main() -> int:
     for link, name in enumerate(("offboard", "gcs")):
         rates = {k[1]: round(v / wall, 1) for k, v in sorted(counts.items()) if k[0] == link}
         print(f"{name} link, messages per second: {rates}")
+    trips = sorted(round_trips_ms)
+    if trips:
+        p50, p99 = trips[len(trips) // 2], trips[min(len(trips) - 1, int(0.99 * len(trips)))]
+        print(
+            f"TIMESYNC round trip: {len(trips)}/{timesyncs} answered, "
+            f"p50 {p50:.2f} ms, p99 {p99:.2f} ms, max {trips[-1]:.2f} ms"
+        )
+    if flooded:
+        print(f"flood: {flooded['sent']} datagrams, {flooded['rate_achieved']:.0f}/s")
     return 0
 
 

@@ -1,0 +1,217 @@
+"""What the SITL does with each good message its links deliver: check, count, apply, answer.
+
+The links have already dropped bad frames (and, with a key, anything not signed with it).
+Here nothing a peer sends may stop the daemon or reach the vehicle unchecked: setpoints and
+commands are validated (sitl.setpoints, sitl.commands), input for other systems or that must
+not be flown is counted by kind, and refusals are told through a Throttle so that a flood of
+bad commands cannot become a flood of STATUSTEXT.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import TYPE_CHECKING
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sitl.commands import Command, Reply
+from sitl.report import Throttle
+from sitl.setpoints import SetpointError, actuator_setpoint, attitude_setpoint
+
+if TYPE_CHECKING:
+    from sitl.server import SitlServer
+
+logger = logging.getLogger("sitl")
+
+SYSTEM_ID, COMPONENT_ID = 1, 1  # the vehicle on every link (MAV_COMP_ID_AUTOPILOT1)
+REFUSAL_TEXTS_PER_S = 5  # refusals told as STATUSTEXT and logged per second; the rest counted
+MAX_PEERS_LOGGED = 16  # distinct (link, system, component) HEARTBEAT senders logged
+_RESULT_KINDS = {
+    mavlink2.MAV_RESULT_DENIED: "denied",
+    mavlink2.MAV_RESULT_TEMPORARILY_REJECTED: "temporarily_rejected",
+    mavlink2.MAV_RESULT_UNSUPPORTED: "unsupported",
+}
+
+
+def _addressed_to_us(msg) -> bool:
+    """Target system and component are ours or broadcast (0)."""
+    return msg.target_system in (0, SYSTEM_ID) and msg.target_component in (0, COMPONENT_ID)
+
+
+class Inbox:
+    """Routes the messages of every link; `dispatch(link_name, msg)` is their callback."""
+
+    def __init__(self, server: SitlServer) -> None:
+        self.server = server
+        self.counters = server.counters
+        self.texts = Throttle(REFUSAL_TEXTS_PER_S, 1.0)
+        self._peers: set[tuple[str, int, int]] = set()
+        self._handlers = {
+            "HEARTBEAT": self._on_heartbeat,
+            "COMMAND_LONG": self._on_command,
+            "COMMAND_INT": self._on_command,
+            "SET_MODE": self._on_set_mode,
+            "SET_ACTUATOR_CONTROL_TARGET": self._on_setpoint,
+            "SET_ATTITUDE_TARGET": self._on_setpoint,
+            "TIMESYNC": self._on_timesync,
+            "PING": self._on_ping,
+            "SETUP_SIGNING": self._on_setup_signing,
+        }
+
+    def dispatch(self, link: str, msg) -> None:
+        """Route one good message; nothing a peer sends may stop the daemon."""
+        handler = self._handlers.get(msg.get_type())
+        if handler is None:
+            return
+        if msg.get_srcSystem() == SYSTEM_ID and msg.get_srcComponent() == COMPONENT_ID:
+            self.counters.add("ignored_own_identity")
+            return
+        try:
+            handler(link, msg)
+        except Exception as exc:
+            self.counters.add("handler_errors")
+            if self._allow_text():
+                logger.error("handling %s from %s failed: %r", msg.get_type(), link, exc)
+                logger.debug("handler failure", exc_info=True)
+
+    def _allow_text(self) -> bool:
+        """Within REFUSAL_TEXTS_PER_S; what is held back is counted (texts_suppressed)."""
+        if self.texts.allow(time.monotonic()):
+            return True
+        self.counters.add("texts_suppressed")
+        return False
+
+    def _refused(self, link: str, what: str, text: str, notify: bool = True) -> None:
+        """Tell a refusal: STATUSTEXT and a warning, within REFUSAL_TEXTS_PER_S."""
+        if not notify:
+            logger.debug("%s from %s: %s", what, link, text)
+        elif self._allow_text():
+            logger.warning("%s from %s: %s", what, link, text)
+            self.server.statustext(mavlink2.MAV_SEVERITY_WARNING, text)
+
+    # --- link monitoring ---------------------------------------------------------------------
+
+    def _on_heartbeat(self, link: str, msg) -> None:
+        peer = (link, msg.get_srcSystem(), msg.get_srcComponent())
+        if peer in self._peers or len(self._peers) > MAX_PEERS_LOGGED:
+            return
+        self._peers.add(peer)
+        if len(self._peers) > MAX_PEERS_LOGGED:
+            logger.warning("more than %d peers: no more are logged", MAX_PEERS_LOGGED)
+            return
+        logger.info(
+            "%s link: peer %d/%d (type %d, autopilot %d) from %s",
+            link,
+            peer[1],
+            peer[2],
+            msg.type,
+            msg.autopilot,
+            self.server.links[link].peer,
+        )
+
+    def _on_timesync(self, link: str, msg) -> None:
+        """Answer a request (tc1 == 0) as PX4 does: tc1 = our clock in ns, ts1 echoed."""
+        if msg.tc1 == 0:
+            reply = mavlink2.MAVLink_timesync_message(self.server.vehicle_time_ns(), msg.ts1)
+            self.server.links[link].send(reply)
+
+    def _on_ping(self, link: str, msg) -> None:
+        """Answer a PING request (target 0/0) as PX4 does; MAVSDK measures latency with it."""
+        if msg.target_system == 0 and msg.target_component == 0:
+            reply = mavlink2.MAVLink_ping_message(
+                msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()
+            )
+            self.server.links[link].send(reply)
+
+    # --- commands ----------------------------------------------------------------------------
+
+    def _on_command(self, link: str, msg) -> None:
+        if not _addressed_to_us(msg):
+            self.counters.reject("command", "other_target")
+            return
+        cmd = Command.from_message(msg)
+        reply = self._run(link, cmd)
+        ack = mavlink2.MAVLink_command_ack_message(
+            cmd.command, reply.result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+        )
+        self.server.links[link].send(ack)
+        self._tell(link, cmd, reply)
+        for answer in reply.then_send:
+            self.server.links[link].send(answer)
+        self.server.flush_events()
+
+    def _on_set_mode(self, link: str, msg) -> None:
+        """SET_MODE (11), as PX4: the DO_SET_MODE it stands for, without a COMMAND_ACK."""
+        if msg.target_system not in (0, SYSTEM_ID):
+            self.counters.reject("command", "other_target")
+            return
+        param2, param3 = self.server.profile.set_mode_params(msg.custom_mode)
+        params = (float(msg.base_mode), param2, param3, 0.0, 0.0, 0.0, 0.0)
+        cmd = Command(mavlink2.MAV_CMD_DO_SET_MODE, params)
+        self._tell(link, cmd, self._run(link, cmd))
+        self.server.flush_events()
+
+    def _run(self, link: str, cmd: Command) -> Reply:
+        """Handle cmd at the current simulated time and count its outcome."""
+        self.server.catch_up()
+        reply = self.server.commands.handle(cmd, link)
+        if reply.result == mavlink2.MAV_RESULT_ACCEPTED:
+            self.counters.accept("command")
+        else:
+            self.counters.reject("command", reply.kind or _RESULT_KINDS.get(reply.result, "failed"))
+        return reply
+
+    def _tell(self, link: str, cmd: Command, reply: Reply) -> None:
+        if reply.text:
+            self._refused(link, f"command {cmd.command}", reply.text, reply.notify)
+
+    # --- setpoints ---------------------------------------------------------------------------
+
+    def _on_setpoint(self, link: str, msg) -> None:
+        if not _addressed_to_us(msg):
+            self.counters.reject("setpoint", "other_target")
+            return
+        kind = msg.get_type()
+        if kind != self.server.profile.setpoint_message:
+            self.counters.reject("setpoint", "wrong_message")
+            return
+        actuator = kind == "SET_ACTUATOR_CONTROL_TARGET"
+        try:
+            sp = actuator_setpoint(msg) if actuator else attitude_setpoint(msg)
+        except SetpointError as exc:
+            self.counters.reject("setpoint", exc.kind)
+            logger.debug("%s from %s rejected: %s", kind, link, exc)
+            return
+        self.server.catch_up()
+        if actuator:
+            self.server.sim.actuator_setpoint(sp)
+            echo_ms = sp.time_usec // 1000
+        else:
+            self.server.sim.attitude_setpoint(sp)
+            echo_ms = sp.time_boot_ms
+        self.counters.accept("setpoint")
+        self.server.setpoint_applied(echo_ms)
+
+    # --- signing -----------------------------------------------------------------------------
+
+    def _on_setup_signing(self, link: str, msg) -> None:
+        """A new key: only signed with the current one, and only with --allow-setup-signing."""
+        if not _addressed_to_us(msg):
+            self.counters.reject("setup_signing", "other_target")
+            return
+        server, key = self.server, bytes(msg.secret_key)
+        if not server.signing:
+            kind, text = "no_key", "SETUP_SIGNING refused: this vehicle has no signing key"
+        elif not server.config.allow_setup_signing:
+            kind, text = "not_allowed", "SETUP_SIGNING refused: not allowed on this vehicle"
+        elif not any(key):
+            kind, text = "zero_key", "SETUP_SIGNING refused: a zero key would end signing"
+        else:
+            server.change_signing_key(key, msg.initial_timestamp)
+            self.counters.accept("setup_signing")
+            logger.warning("signing key changed by SETUP_SIGNING on the %s link", link)
+            server.statustext(mavlink2.MAV_SEVERITY_NOTICE, "Signing key changed")
+            return
+        self.counters.reject("setup_signing", kind)
+        self._refused(link, "message 256", text)
