@@ -14,6 +14,12 @@ Until `start` the loop holds the plan's first sample (at rest where the vehicle 
 nothing; `start` re-initializes the estimator at the latest measurement and starts the plan's
 clock.  While telemetry is stale the output's safe command goes out instead; when samples
 return the estimator is re-initialized at the first of them.
+
+Delay compensation (real time): a sample is one link delay old when it arrives, and the
+setpoint answering it takes another to act, so the estimator (wrapped in
+`mavquad.estimator.DelayCompensator`) runs at the sample's time and its estimate is predicted
+over `delay_s`, the round trip, with the commands sent meanwhile.  The supervisor sets
+`delay_s` (TIMESYNC or an override); lockstep needs none, the vehicle waits for the setpoint.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import numpy as np
 
 from mavquad.config import ControllerConfig
 from mavquad.control import ControlOutput
+from mavquad.estimator import DelayCompensator
 from mavquad.flightlog import LOG_COLUMNS
 from mavquad.mixer import Mixer
 from mavquad.model import hover_wrench
@@ -45,6 +52,7 @@ from mavquad.vehicle import Vehicle
 LOG_EXTRA = ("tick_late_ms", "work_ms", "latency_ms", "safe")
 FLIGHT_COLUMNS = LOG_COLUMNS + LOG_EXTRA
 TELEMETRY_PHASE = 0.2  # real time: ticks are due this share of a period after a sample arrives
+MAX_DELAY_TICKS = 25  # compensation horizon cap: beyond it the prediction is worth little
 PHASE_GAIN = 0.05  # share of the phase error corrected per tick (a ~20-tick time constant)
 
 
@@ -102,20 +110,22 @@ class ControlLoop:
         self.plan = self._plan(trajectory)
         self.ref_state = self.plan.reference.state[0]
         self.sent = 0  # setpoints sent, before and after `start`
-        self.estimator = config.build_estimator(vehicle, telemetry.sample.state)
+        self.delay_s = 0.0  # round-trip delay to compensate (real time), set by the supervisor
+        self.estimator = self._new_estimator(telemetry.sample.state)
         self._wrench = self.hover
         self._force = np.zeros(3)
         self._k = -1
         self._first_tick = 0  # of the flight, set by `start`
         self._seq = 0
         self._stale_since: float | None = None
+        self.recovered_s: float | None = None  # arrival of the first sample after a stale episode
         self._stopped = False
 
     # --- steering, from the supervisor ------------------------------------------------------
 
     def start(self) -> None:
         """Start the plan's clock at the next tick, from a fresh estimate of the latest sample."""
-        self.estimator = self.config.build_estimator(self.vehicle, self.telemetry.sample.state)
+        self.estimator = self._new_estimator(self.telemetry.sample.state)
         self.plan.start_tick = self._first_tick = self._k + 1
         self.stats.started_s = time.monotonic()
 
@@ -129,6 +139,11 @@ class ControlLoop:
         self._stopped = True
         if self.stats.started_s is not None and self.stats.ended_s is None:
             self.stats.ended_s = time.monotonic()
+
+    @property
+    def delay_ticks(self) -> int:
+        """Control periods the estimate is predicted over (0 in lockstep, capped)."""
+        return 0 if self.lockstep else min(MAX_DELAY_TICKS, round(self.delay_s / self.period_s))
 
     @property
     def flying(self) -> bool:
@@ -148,6 +163,9 @@ class ControlLoop:
     def position(self) -> np.ndarray:
         """The latest measured NED position."""
         return self.telemetry.sample.state[:3]
+
+    def _new_estimator(self, state: np.ndarray) -> DelayCompensator:
+        return DelayCompensator(self.config.build_estimator(self.vehicle, state))
 
     def _plan(self, trajectory) -> Plan:
         ticks = math.ceil(trajectory.duration_s / self.period_s) + self.window + 1
@@ -218,7 +236,7 @@ class ControlLoop:
     def _predict_through(self, skipped: int) -> None:
         """Ticks that were never run: the estimator predicts through them with the last command."""
         for _ in range(skipped):
-            self.estimator.update(None, self._wrench)
+            self.estimator.update(None, self._wrench, self.delay_ticks)
         if self.flying and not self.lockstep:
             self.stats.missed_deadlines += skipped
 
@@ -234,11 +252,13 @@ class ControlLoop:
         if self._stale_since is not None:
             gap_s = sample.arrival_s - self._stale_since
             warn(f"telemetry back after a {gap_s:.2f} s gap: estimator re-initialized")
-            self.estimator = self.config.build_estimator(self.vehicle, sample.state)
-            self._stale_since = None
+            self.estimator = self._new_estimator(sample.state)
+            self._stale_since, self.recovered_s = None, sample.arrival_s
             fresh = True
         self._seq = sample.seq
-        x_hat, self._force = self.estimator.update(sample.state if fresh else None, self._wrench)
+        x_hat, self._force = self.estimator.update(
+            sample.state if fresh else None, self._wrench, self.delay_ticks
+        )
         ref_state, ref_wrench, ref_rate = self.plan.reference.window(
             self.plan.index(self._k), self.window, self._force
         )

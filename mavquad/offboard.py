@@ -7,7 +7,20 @@ as home -> start the control loop holding home (`mavquad.controlloop`) -> after 
 setpoints switch to the offboard mode (retrying with backoff) and arm, in the order the
 autopilot wants -> fly the mission (take-off, the named pattern, landing, all relative to
 home) -> detect touchdown -> disarm.
-Our own HEARTBEAT (onboard controller, component 191) goes out at 1 Hz all along.
+Our own HEARTBEAT (onboard controller, component 191) goes out at 1 Hz all along, and so does
+a TIMESYNC request: the lowest of the last five round trips is the delay the control loop
+compensates (its estimate runs at the sample's time and is predicted over the whole round
+trip, the sample's way here plus the setpoint's way back; `--telemetry-delay-ms` overrides it,
+0 while the vehicle never answers; lockstep compensates nothing).  `--signing-key FILE` signs
+all we send and drops unsigned or badly signed packets (the link counts them); the key is
+never printed or logged.
+
+Faults in flight: a vehicle that fails safe (still armed, out of our mode) after a telemetry
+loss is taken back once telemetry returns: generic resumes EXTERNAL on our setpoints by itself,
+PX4 / ArduPilot get the mode request again (summary.json "retakes_s").  Out of our mode without
+a preceding loss means someone else took control: exit 1.  A vehicle whose time_boot_ms goes
+back by more than a second restarted: it is not flown again, exit 1 (a new `mavquad fly`
+takes it over).  The vehicle's state is judged on fresh telemetry only.
 
 SIGINT / SIGTERM: land from where the vehicle is, disarm, write the logs, exit 0; a second
 signal disarms at once (forced).  Before arming a signal just ends the program.
@@ -41,6 +54,7 @@ from mavquad.metrics import flight_metrics
 from mavquad.outputs import OUTPUTS, Autopilot, autopilot_for, make_output
 from mavquad.recorder import CsvRecorder
 from mavquad.report import report
+from mavquad.signing import load_key
 from mavquad.telemetry import ONBOARD_COMPONENT, Telemetry
 from mavquad.trajectories import (
     LANDING_BELOW_M,
@@ -60,6 +74,7 @@ STREAM_ACK_TIMEOUT_S = 1.0  # SET_MESSAGE_INTERVAL is only a request: no ACK is 
 LANDED_TIMEOUT_S = 5.0  # after the landing reference ends, disarm even without touchdown
 EXTENDED_SYS_STATE_HZ = 5.0
 SUPERVISOR_PERIOD_S = 0.05
+TIMESYNC_PERIOD_S = 1.0
 FORCE_DISARM = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in the air
 
 
@@ -103,6 +118,16 @@ def add_arguments(parser) -> None:
     parser.add_argument(
         "--target-system", type=int, default=1, help="the vehicle's system id (also ours)"
     )
+    parser.add_argument(
+        "--telemetry-delay-ms",
+        type=float,
+        help="round-trip delay to compensate, ms (default: measured by TIMESYNC, 0 unanswered)",
+    )
+    parser.add_argument(
+        "--signing-key",
+        help="MAVLink 2 signing key file (32 bytes or 64 hex digits, mode 600): sign all we "
+        "send, drop unsigned or badly signed packets",
+    )
 
 
 def run_from_args(args) -> int:
@@ -110,12 +135,15 @@ def run_from_args(args) -> int:
         raise ValueError("--takeoff-altitude-m must be > 0")
     if not args.heartbeat_timeout_s > 0:
         raise ValueError("--heartbeat-timeout-s must be > 0")
+    if args.telemetry_delay_ms is not None and not 0 <= args.telemetry_delay_ms < 1000:
+        raise ValueError("--telemetry-delay-ms must be in [0, 1000)")
+    signing_key = load_key(args.signing_key) if args.signing_key else None
     vehicle = load_vehicle(args.vehicle)
     config = ControllerConfig(controller=args.controller, rate_hz=args.rate_hz)
     pattern = pattern_segments(args.trajectory, vehicle, config, args.duration)
     log_dir = Path(args.log or time.strftime("logs/fly-%Y%m%d-%H%M%S"))
     log_dir.mkdir(parents=True, exist_ok=True)
-    flight = Flight(args, vehicle, config, pattern, log_dir)
+    flight = Flight(args, vehicle, config, pattern, log_dir, signing_key)
     code = asyncio.run(flight.run())
     if flight.recorder is not None and flight.recorder.rows:
         print(summarize(flight, log_dir))
@@ -125,9 +153,17 @@ def run_from_args(args) -> int:
 class Flight:
     """One `mavquad fly`: the supervisor around the control loop."""
 
-    def __init__(self, args, vehicle, config: ControllerConfig, pattern, log_dir: Path):
+    def __init__(
+        self,
+        args,
+        vehicle,
+        config: ControllerConfig,
+        pattern,
+        log_dir: Path,
+        signing_key: bytes | None = None,
+    ):
         self.args, self.vehicle, self.config, self.pattern = args, vehicle, config, pattern
-        self.log_dir = log_dir
+        self.log_dir, self._signing_key = log_dir, signing_key
         self.telemetry = Telemetry(args.target_system)
         self.link: MavLink | None = None
         self.loop: ControlLoop | None = None
@@ -137,6 +173,7 @@ class Flight:
         self.home = np.zeros(3)
         self.mission: Sequence | None = None
         self.signals = 0
+        self.retakes_s: list[float] = []  # from a failsafe noticed to our mode again
         self._signalled = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
         self._loop_task: asyncio.Task | None = None
@@ -146,14 +183,20 @@ class Flight:
         tlog = self.log_dir / "flight.tlog"
         tlog.unlink(missing_ok=True)
         self.link = await MavLink.open(
-            self.args.connect, self.args.target_system, ONBOARD_COMPONENT, tlog_path=tlog
+            self.args.connect,
+            self.args.target_system,
+            ONBOARD_COMPONENT,
+            tlog_path=tlog,
+            signing_key=self._signing_key,
         )
         self.link.on_message(self.telemetry.handle)
+        self.telemetry.on_text = lambda text: warn(f"vehicle: {text}")
         running = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             running.add_signal_handler(sig, self._on_signal)
         try:
             self._tasks.append(asyncio.create_task(self._heartbeats()))
+            self._tasks.append(asyncio.create_task(self._timesync()))
             await self._prepare()
             await self._take_off()
             return await self._fly()
@@ -185,6 +228,16 @@ class Flight:
         while True:
             self.link.send(msg)
             await asyncio.sleep(1.0)
+
+    async def _timesync(self) -> None:
+        """Time the link's round trip once a second; hand the delay to compensate to the loop."""
+        override_ms = self.args.telemetry_delay_ms
+        while True:
+            self.link.send(self.telemetry.timesync_request(self.link.mav))
+            if self.loop is not None:
+                measured = self.telemetry.round_trip_s or 0.0
+                self.loop.delay_s = measured if override_ms is None else override_ms / 1e3
+            await asyncio.sleep(TIMESYNC_PERIOD_S)
 
     async def _before_take_off(self, awaitable):
         """Await awaitable unless a signal arrives first (then Interrupted)."""
@@ -313,6 +366,7 @@ class Flight:
         lost_s = self.args.heartbeat_timeout_s
         landing_now = False
         seen_in_mode = False  # a HEARTBEAT showed the vehicle armed in our mode
+        confirmed_s = -math.inf  # when the latest such HEARTBEAT arrived
         while True:
             await self._supervise()
             if self.signals >= 2:
@@ -324,23 +378,57 @@ class Flight:
                 landing = landing_segment(here, self.home[2])
                 loop.replan(Sequence(here, [landing], heading))
                 landing_now = True
-            in_mode = (
-                telemetry.armed and telemetry.heartbeat.custom_mode == self.autopilot.custom_mode
-            )
+            if time.monotonic() - telemetry.sample.arrival_s > lost_s:
+                raise FlightError(f"no telemetry for {lost_s:g} s: the vehicle is lost")
+            if telemetry.stale(time.monotonic()):
+                continue  # judge the vehicle's state on fresh telemetry, not on a gap
+            if telemetry.restarts:
+                raise FlightError(
+                    "the vehicle restarted (its time_boot_ms went back): it is not ours to fly "
+                    "any more; start mavquad fly again to take it over"
+                )
+            in_mode = self._in_mode()
             if seen_in_mode and not in_mode:
                 if not telemetry.armed and self._landing_at_ground():
                     warn("the vehicle disarmed itself at touchdown")
                     return 0
-                raise FlightError(
-                    f"the vehicle left {self.autopilot.mode_name} or disarmed: it has control"
-                )
-            seen_in_mode |= in_mode
-            if time.monotonic() - telemetry.sample.arrival_s > lost_s:
-                raise FlightError(f"no telemetry for {lost_s:g} s: the vehicle is lost")
+                # armed and not seen in our mode since telemetry came back: a failsafe of ours
+                recovered_s = loop.recovered_s
+                if not (telemetry.armed and recovered_s is not None and confirmed_s < recovered_s):
+                    raise FlightError(
+                        f"the vehicle left {self.autopilot.mode_name} or disarmed: it has control"
+                    )
+                await self._retake()
+                continue
+            if in_mode:
+                seen_in_mode, confirmed_s = True, telemetry.heartbeat_s
             if self._landing_at_ground() and self._touched_down():
                 break
-        await self._disarm(force=False)
+        await self._disarm(force=False, patience_s=LANDED_TIMEOUT_S)
         return 0
+
+    def _in_mode(self) -> bool:
+        """The latest HEARTBEAT shows the vehicle armed in our offboard mode."""
+        telemetry = self.telemetry
+        return telemetry.armed and telemetry.heartbeat.custom_mode == self.autopilot.custom_mode
+
+    async def _retake(self) -> None:
+        """After a link loss the vehicle failed safe (still armed): once telemetry is back, switch
+        to the offboard mode again (generic resumes EXTERNAL on our setpoints by itself; PX4 and
+        ArduPilot need the request) and note how long that took."""
+        noticed = time.monotonic()
+        warn(f"the vehicle left {self.autopilot.mode_name} during a link loss: taking it back")
+        await self._until(lambda: not self.telemetry.stale(time.monotonic()))
+        await self._set_mode()
+        try:
+            async with asyncio.timeout(MODE_TIMEOUT_S):
+                await self._until(self._in_mode)
+        except TimeoutError:
+            raise FlightError(
+                f"{self.autopilot.mode_name} accepted but not shown within {MODE_TIMEOUT_S:g} s"
+            ) from None
+        self.retakes_s.append(time.monotonic() - noticed)
+        warn(f"back in {self.autopilot.mode_name} after {self.retakes_s[-1]:.2f} s")
 
     def _landing_at_ground(self) -> bool:
         """The plan is landing and its reference has reached the ground."""
@@ -358,11 +446,19 @@ class Flight:
             return True
         return False
 
-    async def _disarm(self, force: bool) -> None:
+    async def _disarm(self, force: bool, patience_s: float = 0.0) -> None:
+        """Disarm; a refusal is asked again for patience_s (its land detector may lag ours)."""
         params = (0, FORCE_DISARM) if force else (0,)
-        result = await self._command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, params, ARM_TIMEOUT_S)
-        if result != mavlink2.MAV_RESULT_ACCEPTED:
-            raise FlightError(f"disarm refused: {self._result(result)}: the vehicle is armed")
+        deadline = time.monotonic() + patience_s
+        while True:
+            result = await self._command(
+                mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, params, ARM_TIMEOUT_S
+            )
+            if result == mavlink2.MAV_RESULT_ACCEPTED:
+                return
+            if time.monotonic() >= deadline:
+                raise FlightError(f"disarm refused: {self._result(result)}: the vehicle is armed")
+            await self._supervise()
 
     async def _command(self, command: int, params, timeout_s: float) -> int | None:
         return await command_long(self.link, self.telemetry, command, params, timeout_s)
@@ -420,6 +516,9 @@ def summarize(flight: Flight, log_dir: Path) -> str:
         "latency_ms": _percentiles(latency),
         "solve_ms": metrics["solve_ms"],
         "link": flight.link.stats.as_dict(),
+        "signed": flight.link.signing,
+        "delay": _delay_summary(flight),
+        "retakes_s": flight.retakes_s,
     }
     lines = [
         f"flew {args.trajectory} with {args.controller} over {flight.output_name} "
@@ -444,13 +543,35 @@ def summarize(flight: Flight, log_dir: Path) -> str:
         f"solve p50 {_fmt(solve['p50'], 'ms')}, p99 {_fmt(solve['p99'], 'ms')}; telemetry to "
         f"setpoint p50 {_fmt(latency['p50'], 'ms')}, p99 {_fmt(latency['p99'], 'ms')}"
     )
+    delay = summary["delay"]
+    lines.append(
+        f"link round trip {_fmt(delay['round_trip_ms'], 'ms')} ({delay['source']}), "
+        f"compensated {delay['compensated_ticks']} ticks"
+    )
     if stats.stale_episodes:
         lines.append(
-            f"telemetry lost {stats.stale_episodes} time(s): {stats.safe_ticks} safe ticks"
+            f"telemetry lost {stats.stale_episodes} time(s): {stats.safe_ticks} safe ticks, "
+            f"{len(flight.retakes_s)} take-over(s) after a failsafe"
         )
     (log_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     lines.append(f"logs: {log_dir}/ flight.csv, flight.tlog, metrics.json, summary.json")
     return "\n".join(lines)
+
+
+def _delay_summary(flight: Flight) -> dict:
+    """The measured link delay and the one compensated (ms, ticks), and where it came from."""
+    round_trip_s, loop = flight.telemetry.round_trip_s, flight.loop
+    if flight.args.telemetry_delay_ms is not None:
+        source = "override"
+    else:
+        source = "timesync" if round_trip_s is not None else "none"
+    return {
+        "source": source,
+        "round_trip_ms": None if round_trip_s is None else round_trip_s * 1e3,
+        "one_way_ms": None if round_trip_s is None else round_trip_s * 1e3 / 2,
+        "compensated_ms": loop.delay_s * 1e3,
+        "compensated_ticks": loop.delay_ticks,
+    }
 
 
 def _step_metrics(log, span_s: tuple[float, float]) -> dict:

@@ -5,13 +5,17 @@ LOCAL_POSITION_NED (so a burst never queues up behind the control loop) and pair
 12-state measurement of `mavquad.model`, read straight from MAVLink's frames (PROTOCOL.md).
 A sample is complete when both messages carry the same time_boot_ms (mavquad-sitl stamps
 them together) or when each has been renewed since the last sample (PX4 stamps them apart).
-It also keeps the autopilot's HEARTBEAT and landed state, and hands COMMAND_ACKs to waiters.
+It also keeps the autopilot's HEARTBEAT and landed state, passes its STATUSTEXTs on, hands
+COMMAND_ACKs to waiters, and times TIMESYNC round trips (answers to `timesync_request`, ts1
+echoed: the lowest of the last ROUND_TRIPS_KEPT is the link's round-trip delay, since a busy
+host only ever adds to one).
 """
 
 from __future__ import annotations
 
 import asyncio
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +30,8 @@ LANDED_Z_TOLERANCE_M = 0.03  # within this of the ground (NED z) ...
 LANDED_SPEED_MPS = 0.05  # ... and slower than this vertically ...
 LANDED_HOLD_S = 0.5  # ... for this long counts as landed, when the vehicle does not say
 LANDED_STATE_FRESH_S = 1.0  # an EXTENDED_SYS_STATE older than this is not believed
+RESTART_BACKSTEP_MS = 1000  # time_boot_ms going back by more than this: the vehicle restarted
+ROUND_TRIPS_KEPT = 5  # TIMESYNC round trips the delay estimate is the lowest of
 
 
 @dataclass(frozen=True)
@@ -47,6 +53,7 @@ class Telemetry:
         self.system_id, self.own_component = system_id, own_component
         self.clock = clock
         self.heartbeat: mavlink2.MAVLink_heartbeat_message | None = None
+        self.heartbeat_s = -float("inf")  # when it arrived
         self.landed_state = mavlink2.MAV_LANDED_STATE_UNDEFINED
         self._landed_state_s = -float("inf")  # when landed_state arrived
         self.sample: Sample | None = None
@@ -56,6 +63,18 @@ class Telemetry:
         self._new_sample = asyncio.Event()
         self._acks: dict[int, asyncio.Future] = {}
         self._still_since: float | None = None
+        self._round_trips: deque[float] = deque(maxlen=ROUND_TRIPS_KEPT)
+        self.on_text = None  # called with the text of each STATUSTEXT from the autopilot
+        self.restarts = 0  # times time_boot_ms went back by more than RESTART_BACKSTEP_MS
+
+    @property
+    def round_trip_s(self) -> float | None:
+        """The lowest of the last TIMESYNC round trips, None before any was answered."""
+        return min(self._round_trips) if self._round_trips else None
+
+    def timesync_request(self, mav) -> object:
+        """A TIMESYNC request stamped with our clock (ns), which the answer echoes in ts1."""
+        return mav.timesync_encode(0, round(self.clock() * 1e9))
 
     @property
     def armed(self) -> bool:
@@ -68,7 +87,7 @@ class Telemetry:
         kind = msg.get_type()
         if kind == "HEARTBEAT":
             if msg.type not in _NOT_VEHICLES and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID:
-                self.heartbeat = msg
+                self.heartbeat, self.heartbeat_s = msg, self.clock()
                 self._new_heartbeat.set()
         elif kind == "ATTITUDE":
             self._attitude, self._fresh_attitude = msg, True
@@ -78,6 +97,12 @@ class Telemetry:
             self._pair()
         elif kind == "EXTENDED_SYS_STATE":
             self.landed_state, self._landed_state_s = msg.landed_state, self.clock()
+        elif kind == "STATUSTEXT":
+            if self.on_text is not None:
+                self.on_text(msg.text)
+        elif kind == "TIMESYNC":
+            if msg.tc1 != 0 and 0 < msg.ts1 <= round(self.clock() * 1e9):
+                self._round_trips.append(self.clock() - msg.ts1 / 1e9)
         elif kind == "COMMAND_ACK":
             waiter = self._acks.get(msg.command)
             ours = msg.target_component in (0, self.own_component)  # 0: before MAVLink 2
@@ -98,6 +123,8 @@ class Telemetry:
         )
         seq = self.sample.seq + 1 if self.sample else 1
         stamp = max(att.time_boot_ms, pos.time_boot_ms)
+        if self.sample is not None and stamp < self.sample.time_boot_ms - RESTART_BACKSTEP_MS:
+            self.restarts += 1
         self.sample = Sample(state, stamp, self.clock(), seq)
         self._new_sample.set()
 

@@ -1,0 +1,279 @@
+"""`mavquad fly` against real `mavquad-sitl` processes on faulty links: signing, delay and loss
+through `sitl.relay`, a blackout in flight.
+
+Each test starts its own daemons on free loopback ports; waits are on conditions with timeouts.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import signal
+import subprocess
+import time
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+from test_integration import PYTHON, fly_command, free_udp_port, start_sitl, stop
+
+from mavquad.telemetry import Telemetry
+
+FLY_TIMEOUT_S = 120
+
+
+def _sitl_has(flag: str) -> bool:
+    """Whether this checkout's SITL knows a command-line flag (the SITL side grows meanwhile)."""
+    done = subprocess.run(
+        [PYTHON, "-m", "sitl.cli", "--help"], capture_output=True, text=True, check=False
+    )
+    return flag in done.stdout
+
+
+NEEDS_SIGNING = pytest.mark.skipif(
+    not _sitl_has("--signing-key"), reason="the SITL has no --signing-key yet"
+)
+
+
+def _key_file(tmp_path):
+    path = tmp_path / "key"
+    path.write_text(secrets.token_hex(32) + "\n")
+    os.chmod(path, 0o600)
+    return path
+
+
+def _start_relay(listen: int, forward: int, *impairment) -> subprocess.Popen:
+    """A relay vehicle -> controller, once it listens (its first stdout line)."""
+    relay = subprocess.Popen(
+        [PYTHON, "-m", "sitl.relay", "--listen", f"127.0.0.1:{listen}"]
+        + ["--forward", f"127.0.0.1:{forward}", "--seed", "1", *impairment],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    line = relay.stdout.readline()  # blocks until it prints or dies (EOF)
+    assert "listening" in line, relay.communicate(timeout=5)[1]
+    return relay
+
+
+def _fly(port: int, log_dir, trajectory: str, *extra) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        fly_command(port, log_dir, trajectory, False, *extra),
+        capture_output=True,
+        text=True,
+        timeout=FLY_TIMEOUT_S,
+        check=False,
+    )
+
+
+def _fly_through_relay(
+    tmp_path, name: str, trajectory: str, relay_args, fly_args, profile: str = "generic"
+):
+    """SITL -> relay -> controller in real time: (controller run, summary, metrics, SITL stats
+    with its log as "output")."""
+    relay_port, port = free_udp_port(), free_udp_port()
+    log_dir, stats_file = tmp_path / name, tmp_path / f"{name}-sitl.json"
+    relay = _start_relay(relay_port, port, *relay_args)
+    sitl = start_sitl(relay_port, profile, False, None, "--stats-file", str(stats_file))
+    try:
+        done = _fly(port, log_dir, trajectory, *fly_args)
+    finally:
+        sitl_rc, relay_rc = stop(sitl), stop(relay)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert sitl_rc == 0 and relay_rc == 0
+    summary = json.loads((log_dir / "summary.json").read_text())
+    metrics = json.loads((log_dir / "metrics.json").read_text())["flight"]
+    sitl_stats = json.loads(stats_file.read_text())
+    sitl_stats["output"] = sitl.stdout.read()
+    return done, summary, metrics, sitl_stats
+
+
+def _from_autopilot(msg):
+    """msg as received from system 1, component 1 (packed and parsed, headers and all)."""
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    return mav.parse_char(msg.pack(mav))
+
+
+def test_round_trip_is_the_lowest_of_the_last_five_answers():
+    now = [100.0]
+    telemetry = Telemetry(1, clock=lambda: now[0])
+    assert telemetry.round_trip_s is None
+    for rtt_s in (0.03, 0.08, 0.05, 0.06, 0.07, 0.09):
+        request = telemetry.timesync_request(mavlink2.MAVLink(None))
+        now[0] += rtt_s
+        telemetry.handle(_from_autopilot(mavlink2.MAVLink_timesync_message(123, request.ts1)))
+    assert telemetry.round_trip_s == pytest.approx(0.05)  # 0.03 fell out of the five
+    telemetry.handle(_from_autopilot(mavlink2.MAVLink_timesync_message(0, 5)))  # a request
+    assert telemetry.round_trip_s == pytest.approx(0.05)
+
+
+def test_time_boot_ms_going_back_counts_as_a_restart():
+    telemetry = Telemetry(1)
+    for time_boot_ms in (5000, 5010, 3990, 4000, 100):
+        telemetry.handle(_from_autopilot(mavlink2.MAVLink_attitude_message(time_boot_ms, *[0] * 6)))
+        position = mavlink2.MAVLink_local_position_ned_message(time_boot_ms, *[0] * 6)
+        telemetry.handle(_from_autopilot(position))
+    assert telemetry.restarts == 2  # 5010 -> 3990 and 4000 -> 100, not 5000 -> 5010
+
+
+def test_bad_signing_key_is_one_line_and_exit_2(tmp_path):
+    key = _key_file(tmp_path)
+    os.chmod(key, 0o644)
+    done = _fly(free_udp_port(), tmp_path / "log", "hover", "--signing-key", str(key))
+    assert done.returncode == 2
+    assert done.stderr.strip().count("\n") == 0 and "chmod 600" in done.stderr
+    assert key.read_text().strip() not in done.stderr
+
+
+@NEEDS_SIGNING
+def test_signed_lockstep_hover(tmp_path):
+    """Both sides sign with one key: the flight goes through, nothing is rejected, and the key
+    appears in neither the output nor the logs."""
+    key = _key_file(tmp_path)
+    port = free_udp_port()
+    sitl = start_sitl(port, "generic", True, None, "--signing-key", str(key))
+    log_dir = tmp_path / "log"
+    try:
+        done = _fly(
+            port, log_dir, "hover", "--lockstep", "--duration", "1", "--signing-key", str(key)
+        )
+    finally:
+        stop(sitl)
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads((log_dir / "summary.json").read_text())
+    assert summary["signed"] is True
+    assert summary["link"]["rx_unsigned_rejected"] == 0
+    assert summary["link"]["rx_bad_signature"] == 0
+    secret = key.read_text().strip()
+    assert secret not in done.stdout + done.stderr
+    assert not any(bytes.fromhex(secret) in f.read_bytes() for f in log_dir.iterdir())
+
+
+@NEEDS_SIGNING
+def test_unsigned_controller_is_not_heard_by_a_signing_sitl(tmp_path):
+    """Without the key the controller's commands are dropped: no arming, exit 1 (not a hang)."""
+    port = free_udp_port()
+    sitl = start_sitl(port, "generic", True, None, "--signing-key", str(_key_file(tmp_path)))
+    try:
+        done = _fly(port, tmp_path / "log", "hover", "--lockstep", "--heartbeat-timeout-s", "3")
+    finally:
+        stop(sitl)
+    assert done.returncode == 1, done.stderr[-3000:]
+    assert "no answer to arming" in done.stderr
+
+
+HELIX = ("--duration", "8")  # one turn of the helix
+
+
+def test_helix_through_loss_and_delay_with_compensation(tmp_path):
+    """20 % loss and 20 ms each way, the delay measured by TIMESYNC and compensated over the
+    round trip: the helix is flown within 6 cm RMSE.  Measured: clean 0.004-0.005 m, impaired
+    0.026-0.034 m (not the 2x of clean first aimed at); uncompensated it diverges (1.9 m)."""
+    _, _, clean, _ = _fly_through_relay(tmp_path, "clean", "helix", (), HELIX)
+    impaired = ("--loss", "0.2", "--delay-ms", "20")
+    _, summary, metrics, _ = _fly_through_relay(tmp_path, "impaired", "helix", impaired, HELIX)
+    delay = summary["delay"]
+    print(f"helix RMSE clean {clean['rmse_m']:.4f} m, impaired {metrics['rmse_m']:.4f} m; {delay}")
+    assert clean["rmse_m"] <= 0.03
+    assert metrics["rmse_m"] <= 0.06
+    assert delay["source"] == "timesync"
+    assert 35 <= delay["round_trip_ms"] <= 80  # 2 x 20 ms plus the hosts' own
+    assert delay["compensated_ticks"] == round(delay["compensated_ms"] / 10)
+
+
+@pytest.mark.parametrize("profile", ["generic", "px4"])
+def test_blackout_in_flight_fails_safe_then_the_controller_takes_back_over(tmp_path, profile):
+    """A 2 s blackout while hovering: the SITL holds after its 1 s timeout; when the link returns
+    the controller has its mode again (generic: its stream resumes EXTERNAL; px4: it asks for
+    OFFBOARD again), finishes the flight, lands and disarms."""
+    blackout = ("--blackout", f"{BLACKOUT_AT_S}:2")
+    done, summary, _, sitl = _fly_through_relay(
+        tmp_path, profile, "hover", blackout, ("--duration", "14"), profile
+    )
+    print(f"{profile}: retakes {summary['retakes_s']}, stale episodes {summary['stale_episodes']}")
+    assert summary["stale_episodes"] == 1, done.stderr[-3000:]
+    assert "Failsafe: setpoint stream lost" in sitl["output"]
+    if profile == "generic":
+        assert "vehicle: Setpoints are back: external control resumed" in done.stderr
+        assert summary["retakes_s"] == []  # the stream resumed EXTERNAL before a HOLD was seen
+    else:
+        assert "left OFFBOARD during a link loss" in done.stderr
+        assert len(summary["retakes_s"]) == 1 and summary["retakes_s"][0] < 5.0
+    assert sitl["final"] and not sitl["armed"]
+
+
+BLACKOUT_AT_S = 9.0  # after the relay starts: the vehicle hovers by then (take-off ~ 5 s)
+
+
+def _wait_for(stats_file, condition, timeout_s: float) -> dict:
+    """The SITL's --stats-file (rewritten every second) once condition(stats) holds."""
+    deadline = time.monotonic() + timeout_s
+    stats = {}
+    while time.monotonic() < deadline:
+        try:
+            stats = json.loads(stats_file.read_text())
+        except (OSError, ValueError):  # not written yet
+            stats = {}
+        if stats and condition(stats):
+            return stats
+        time.sleep(0.1)
+    raise AssertionError(f"SITL state not reached within {timeout_s:g} s: {stats}")
+
+
+def _flying(stats) -> bool:
+    return stats["armed"] and stats["mode"] == "EXTERNAL" and stats["time_boot_ms"] > 0
+
+
+def _start_fly(port: int, log_dir, *extra) -> subprocess.Popen:
+    return subprocess.Popen(
+        fly_command(port, log_dir, "hover", False, *extra),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def test_restarted_sitl_is_detected_and_the_controller_exits_1(tmp_path):
+    """kill -9 of the SITL in flight and a new one on the same port: its time_boot_ms starts
+    over, the controller says the vehicle restarted and exits 1 (it does not fly it again)."""
+    port = free_udp_port()
+    first_stats = tmp_path / "first.json"
+    sitl = start_sitl(port, "generic", False, None, "--stats-file", str(first_stats))
+    controller = _start_fly(port, tmp_path / "log", "--duration", "60")
+    second = None
+    try:
+        _wait_for(first_stats, _flying, 30.0)
+        sitl.send_signal(signal.SIGKILL)
+        sitl.wait(timeout=10)
+        second = start_sitl(port, "generic", False)
+        _, err = controller.communicate(timeout=30)
+        assert controller.returncode == 1, err[-3000:]
+        assert "the vehicle restarted" in err
+    finally:
+        controller.kill()
+        stop(sitl)
+        if second is not None:
+            stop(second)
+
+
+def test_second_controller_flies_after_the_first_was_killed(tmp_path):
+    """kill -9 of a controller in flight: the SITL holds, lands and disarms; a new `mavquad fly`
+    on the same port then flies the vehicle again."""
+    port = free_udp_port()
+    stats_file = tmp_path / "sitl.json"
+    sitl = start_sitl(
+        port, "generic", False, None, "--stats-file", str(stats_file), "--hold-before-land-s", "1"
+    )
+    first = _start_fly(port, tmp_path / "first", "--duration", "60")
+    try:
+        _wait_for(stats_file, _flying, 30.0)
+        first.send_signal(signal.SIGKILL)
+        first.wait(timeout=10)
+        _wait_for(stats_file, lambda s: s["failsafe"], 10.0)
+        _wait_for(stats_file, lambda s: not s["armed"], 30.0)
+        done = _fly(port, tmp_path / "second", "hover", "--duration", "2")
+        assert done.returncode == 0, done.stderr[-3000:]
+        assert json.loads((tmp_path / "second" / "summary.json").read_text())["ticks"] > 300
+    finally:
+        first.kill()
+        stop(sitl)
