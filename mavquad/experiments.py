@@ -21,29 +21,20 @@ from mavquad.flightlog import write_csv
 from mavquad.frames import paper_to_ned
 from mavquad.linear import continuous_model
 from mavquad.metrics import flight_metrics, steady_state_error_m
+from mavquad.paper import STEP_TARGET_PAPER, step_trajectory
 from mavquad.plots import plot_flight, plot_openloop
-from mavquad.reference import fastest_feasible_duration
 from mavquad.simulate import fly
-from mavquad.trajectories import Helix, Hover, SCurveProfile, SmoothMove, TrajectorySample
+from mavquad.trajectories import HELIX_PERIOD_S, Helix, Hover, SmoothMove, TrajectorySample
 from mavquad.vehicle import Vehicle, load_vehicle
 from sitl.physics import Plant
 from sitl.sensors import SensorNoise
 from sitl.wind import CompositeWind, ConstantWind, DrydenTurbulence
 
 NAMES = ("openloop", "step", "line", "spiral", "noise", "wind", "mismatch")
-PAPER_TABLE_II = {  # axis: (rise s, settle s, overshoot %), the paper's MPC step to (1, 1, 1) m
-    "x": (0.72, 2.091, 4.143),
-    "y": (0.72, 2.063, 3.9725),
-    "z": (0.77, 1.745, 2.1275),
-}
-STEP_TARGET_PAPER = (1.0, 1.0, 1.0)
-STEP_TILT_MARGIN_DEG = 3.0  # the shaped step leaves this much tilt to the feedback
-STEP_PROFILE = SCurveProfile(0.2)
 WIND_50_KMH_MPS = 50 / 3.6
 WIND_RISE_S = 3.0
 LIGHT_W20_MPS = 15 * 0.514444  # MIL-F-8785C light turbulence: 15 knots at 20 ft
 DRYDEN_WIDE_TILT_DEG = 55.0
-HELIX_PERIOD_S = 8.0
 RAW_STEP_AT_S = 0.5
 
 
@@ -82,14 +73,6 @@ class Run:
 def _both(config: ControllerConfig, **run) -> list[Run]:
     """The same run with MPC and with LQR."""
     return [Run(c, replace(config, controller=c), **run) for c in ("mpc", "lqr")]
-
-
-def step_trajectory(vehicle: Vehicle, config: ControllerConfig) -> SmoothMove:
-    """The paper's step from rest to (1, 1, 1) m, shaped to the vehicle's limits."""
-    start, end = np.zeros(3), paper_to_ned(STEP_TARGET_PAPER)
-    tilt = math.radians(config.tilt_max_deg - STEP_TILT_MARGIN_DEG)
-    duration = fastest_feasible_duration(vehicle, start, end, tilt, STEP_PROFILE)
-    return SmoothMove(start, end, duration, profile=STEP_PROFILE)
 
 
 def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConfig) -> list[Run]:

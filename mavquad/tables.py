@@ -4,7 +4,7 @@
 
 from __future__ import annotations
 
-from mavquad.experiments import PAPER_TABLE_II
+from mavquad.paper import PAPER_TABLE_II
 
 
 def _fmt(value, scale: float = 1.0, digits: int = 2) -> str:

@@ -401,7 +401,7 @@ PATTERNS = ("hover", "step", "line", "helix", "figure8", "waypoints:FILE", "demo
 
 def _step(vehicle: Vehicle, config: ControllerConfig) -> SmoothMove:
     """The paper's step to (1, 1, 1) m, shaped to the vehicle (as in the step experiment)."""
-    from mavquad.experiments import step_trajectory  # imports this module: import it late
+    from mavquad.paper import step_trajectory  # it imports this module: import it late
 
     return step_trajectory(vehicle, config)
 
