@@ -531,6 +531,12 @@ def summarize(flight: Flight, log_dir: Path) -> str:
         f"y {metrics['rmse_axis_m']['y']:.3f}, z {metrics['rmse_axis_m']['z']:.3f}), "
         f"max error {metrics['max_error_m']:.3f} m, max tilt {metrics['max_tilt_deg']:.1f} deg",
     ]
+    summary["pattern"] = _pattern_metrics(log, flight.mission)
+    pattern = summary["pattern"]
+    lines.append(
+        f"{args.trajectory} alone (take-off and landing left out): RMSE "
+        f"{_fmt_mm(pattern['rmse_m'])}, max error {_fmt_mm(pattern['max_error_m'])}"
+    )
     if "step" in [segment.name for segment in flight.mission.segments]:
         summary["step"] = _step_metrics(log, flight.mission.span_s("step"))
         for axis, m in summary["step"].items():
@@ -574,12 +580,26 @@ def _delay_summary(flight: Flight) -> dict:
     }
 
 
-def _step_metrics(log, span_s: tuple[float, float]) -> dict:
-    """Step response per axis over one span of the flight."""
+def _part(log, span_s: tuple[float, float]) -> dict:
+    """The rows of log with start <= t < end."""
     start_s, end_s = span_s
     inside = (log["t"] >= start_s) & (log["t"] < end_s)
-    part = {k: v[inside] for k, v in log.items()}
-    return flight_metrics(part, step_axes=("x", "y", "z"))["step"]
+    return {k: v[inside] for k, v in log.items()}
+
+
+def _step_metrics(log, span_s: tuple[float, float]) -> dict:
+    """Step response per axis over one span of the flight."""
+    return flight_metrics(_part(log, span_s), step_axes=("x", "y", "z"))["step"]
+
+
+def _pattern_metrics(log, mission) -> dict:
+    """Tracking over the flown pattern alone: from the end of the take-off to the start of the
+    landing. The landing's reference ends below the ground and the vehicle stops on it, and how
+    long it sits there before the disarm depends on the vehicle's land detector, not on control."""
+    span_s = (mission.span_s("takeoff")[1], mission.span_s("landing")[0])
+    metrics = flight_metrics(_part(log, span_s))
+    keys = ("rmse_m", "rmse_axis_m", "max_error_m", "max_tilt_deg")
+    return {"span_s": list(span_s), **{key: metrics[key] for key in keys}}
 
 
 def _percentiles(values) -> dict:
@@ -596,3 +616,7 @@ def _percentiles(values) -> dict:
 
 def _fmt(value, unit: str) -> str:
     return "n/a" if value is None else f"{value:.2f} {unit}"
+
+
+def _fmt_mm(value_m: float | None) -> str:
+    return "n/a" if value_m is None else f"{value_m * 1e3:.1f} mm"

@@ -122,15 +122,15 @@ def test_step_over_mavlink(tmp_path, profile, lockstep):
 
 @pytest.mark.parametrize("profile", ["generic", "px4"])
 def test_helix_over_mavlink_lockstep(tmp_path, profile):
-    summary, metrics = fly(tmp_path, profile, "helix", lockstep=True)
-    assert metrics["rmse_m"] <= (0.02 if profile == "generic" else 0.05)
+    summary, _ = fly(tmp_path, profile, "helix", lockstep=True)
+    assert summary["pattern"]["rmse_m"] <= (0.005 if profile == "generic" else 0.01)
     assert summary["real_time_factor"] > 1.0  # lockstep runs faster than real time
 
 
 @pytest.mark.parametrize("profile", ["generic", "px4"])
 def test_helix_over_mavlink_realtime(tmp_path, profile):
-    _, metrics = fly(tmp_path, profile, "helix", lockstep=False)
-    assert metrics["rmse_m"] <= (0.03 if profile == "generic" else 0.06)
+    summary, _ = fly(tmp_path, profile, "helix", lockstep=False)
+    assert summary["pattern"]["rmse_m"] <= (0.03 if profile == "generic" else 0.06)
 
 
 def test_tlog_holds_both_directions(tmp_path):

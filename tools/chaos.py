@@ -139,9 +139,9 @@ class Flight:
         codes = {name: stop(p) for name, p in self.processes.items()}
         self.gcs.close()
         result = {"exit_codes": codes}
-        metrics = self.folder / "log" / "metrics.json"
-        if metrics.exists():
-            result["rmse_m"] = json.loads(metrics.read_text())["flight"]["rmse_m"]
+        summary = self.folder / "log" / "summary.json"
+        if summary.exists():  # the pattern alone: take-off and landing left out
+            result["rmse_m"] = json.loads(summary.read_text())["pattern"]["rmse_m"]
         if self.stats_file.exists():
             result["sitl_stats"] = json.loads(self.stats_file.read_text())
         return result
