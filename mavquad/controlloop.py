@@ -15,11 +15,15 @@ nothing; `start` re-initializes the estimator at the latest measurement and star
 clock.  While telemetry is stale the output's safe command goes out instead; when samples
 return the estimator is re-initialized at the first of them.
 
-Delay compensation (real time): a sample is one link delay old when it arrives, and the
-setpoint answering it takes another to act, so the estimator (wrapped in
-`mavquad.estimator.DelayCompensator`) runs at the sample's time and its estimate is predicted
-over `delay_s`, the round trip, with the commands sent meanwhile.  The supervisor sets
-`delay_s` (TIMESYNC or an override); lockstep needs none, the vehicle waits for the setpoint.
+Delay compensation: each sample is placed at the tick it was taken at (lockstep: its
+time_boot_ms; real time: its time_boot_ms on our clock, `Telemetry.fastest_arrival_s`, less half
+the round trip `delay_s`, the link taken as symmetric), however late it came in; the estimator
+(wrapped in `mavquad.estimator.DelayCompensator`) runs at that tick, and its estimate is
+predicted with the commands sent since to the tick this tick's setpoint acts at,
+`uplink_ticks` (half the round trip) ahead.  The reference is looked up at that tick too, or
+the vehicle would fly the plan that much late.  The supervisor sets `delay_s` (TIMESYNC or an
+override); in lockstep it is 0, the vehicle waits for the setpoint.  The log pairs each sample
+with the reference at the tick it was taken at, so a delay does not show up as an error.
 """
 
 from __future__ import annotations
@@ -52,7 +56,6 @@ from mavquad.vehicle import Vehicle
 LOG_EXTRA = ("tick_late_ms", "work_ms", "latency_ms", "safe")
 FLIGHT_COLUMNS = LOG_COLUMNS + LOG_EXTRA
 TELEMETRY_PHASE = 0.2  # real time: ticks are due this share of a period after a sample arrives
-MAX_DELAY_TICKS = 25  # compensation horizon cap: beyond it the prediction is worth little
 PHASE_GAIN = 0.05  # share of the phase error corrected per tick (a ~20-tick time constant)
 
 
@@ -111,12 +114,14 @@ class ControlLoop:
         self.ref_state = self.plan.reference.state[0]
         self.sent = 0  # setpoints sent, before and after `start`
         self.delay_s = 0.0  # round-trip delay to compensate (real time), set by the supervisor
-        self.estimator = self._new_estimator(telemetry.sample.state)
-        self._wrench = self.hover
+        self._t0 = time.monotonic()  # real time: when tick 0 was due (phase-locked)
+        self._boot0_ms = telemetry.sample.time_boot_ms  # lockstep: the vehicle's time at tick 0
+        self.estimator = self._new_estimator(telemetry.sample)
         self._force = np.zeros(3)
         self._k = -1
         self._first_tick = 0  # of the flight, set by `start`
         self._seq = 0
+        self._sample_k = -1  # the tick the latest sample was taken at
         self._stale_since: float | None = None
         self.recovered_s: float | None = None  # arrival of the first sample after a stale episode
         self._stopped = False
@@ -125,7 +130,7 @@ class ControlLoop:
 
     def start(self) -> None:
         """Start the plan's clock at the next tick, from a fresh estimate of the latest sample."""
-        self.estimator = self._new_estimator(self.telemetry.sample.state)
+        self.estimator = self._new_estimator(self.telemetry.sample)
         self.plan.start_tick = self._first_tick = self._k + 1
         self.stats.started_s = time.monotonic()
 
@@ -142,8 +147,13 @@ class ControlLoop:
 
     @property
     def delay_ticks(self) -> int:
-        """Control periods the estimate is predicted over (0 in lockstep, capped)."""
-        return 0 if self.lockstep else min(MAX_DELAY_TICKS, round(self.delay_s / self.period_s))
+        """The compensated round trip in control periods (0 in lockstep)."""
+        return 0 if self.lockstep else round(self.delay_s / self.period_s)
+
+    @property
+    def uplink_ticks(self) -> int:
+        """Periods a setpoint travels before it acts: half the compensated round trip."""
+        return self.delay_ticks // 2
 
     @property
     def flying(self) -> bool:
@@ -164,8 +174,18 @@ class ControlLoop:
         """The latest measured NED position."""
         return self.telemetry.sample.state[:3]
 
-    def _new_estimator(self, state: np.ndarray) -> DelayCompensator:
-        return DelayCompensator(self.config.build_estimator(self.vehicle, state))
+    def _new_estimator(self, sample: Sample) -> DelayCompensator:
+        """An estimator started at sample, at the tick it was taken at."""
+        estimator = self.config.build_estimator(self.vehicle, sample.state)
+        horizon_cap = math.ceil(STALE_S / self.period_s)  # staler than that is not flown on
+        return DelayCompensator(estimator, self._taken_at(sample), self.hover, horizon_cap)
+
+    def _taken_at(self, sample: Sample) -> int:
+        """The tick sample was taken at (see the module docstring)."""
+        if self.lockstep:
+            return round((sample.time_boot_ms - self._boot0_ms) / (self.period_s * 1e3))
+        taken_s = self.telemetry.fastest_arrival_s(sample) - self.delay_s / 2
+        return round((taken_s - self._t0) / self.period_s)
 
     def _plan(self, trajectory) -> Plan:
         ticks = math.ceil(trajectory.duration_s / self.period_s) + self.window + 1
@@ -185,33 +205,31 @@ class ControlLoop:
 
     async def _run_realtime(self) -> None:
         period = self.period_s
-        t0 = time.monotonic()
-        k = 0
+        k = max(0, math.ceil((time.monotonic() - self._t0) / period))
         while not self._stopped:
-            due = t0 + k * period
+            due = self._t0 + k * period
             delay = due - time.monotonic()
             await asyncio.sleep(max(0.0, delay))  # always yield: telemetry is parsed meanwhile
             if self._stopped:
                 return
             now = time.monotonic()
-            behind = int((now - t0) / period) - k
+            behind = int((now - self._t0) / period) - k
             if behind > 0:
-                self._predict_through(behind)
+                self._skipped(behind)
                 k += behind
-                due = t0 + k * period
+                due = self._t0 + k * period
             self._k = k
-            self._tick(now, now - due, round((due - t0) * 1e6))
+            self._tick(now, now - due, round((due - self._t0) * 1e6))
             if self.flying and time.monotonic() > due + period:
                 self.stats.missed_deadlines += 1
             k += 1
             age_s = now - self.telemetry.sample.arrival_s
             if age_s < STALE_S:  # follow the telemetry's phase (modulo one period)
                 error_s = (age_s - TELEMETRY_PHASE * period + period / 2) % period - period / 2
-                t0 -= PHASE_GAIN * error_s
+                self._t0 -= PHASE_GAIN * error_s
 
     async def _run_lockstep(self) -> None:
         period_ms = self.period_s * 1e3
-        boot_ms = None
         mismatch_warned = False
         while not self._stopped:
             sample = await self.telemetry.wait_sample(STALE_S)
@@ -220,8 +238,7 @@ class ControlLoop:
                 last = self.telemetry.sample
                 self._blind(last.time_boot_ms * 1000)
                 continue
-            boot_ms = sample.time_boot_ms if boot_ms is None else boot_ms
-            ticks = (sample.time_boot_ms - boot_ms) / period_ms
+            ticks = (sample.time_boot_ms - self._boot0_ms) / period_ms
             k = round(ticks)
             if abs(ticks - k) > 0.25 and not mismatch_warned:
                 mismatch_warned = True
@@ -229,16 +246,14 @@ class ControlLoop:
             if k <= self._k:
                 continue  # a sample of a tick already answered
             if self._k >= 0:
-                self._predict_through(k - self._k - 1)
+                self._skipped(k - self._k - 1)
             self._k = k
             self._tick(now, now - sample.arrival_s, sample.time_boot_ms * 1000)
 
-    def _predict_through(self, skipped: int) -> None:
-        """Ticks that were never run: the estimator predicts through them with the last command."""
-        for _ in range(skipped):
-            self.estimator.update(None, self._wrench, self.delay_ticks)
+    def _skipped(self, ticks: int) -> None:
+        """Ticks that were never run (the vehicle held the last setpoint): missed deadlines."""
         if self.flying and not self.lockstep:
-            self.stats.missed_deadlines += skipped
+            self.stats.missed_deadlines += ticks
 
     def _tick(self, now: float, late_s: float, time_us: int) -> None:
         """Estimate, look up the reference window, solve, send the setpoint stamped time_us."""
@@ -252,15 +267,17 @@ class ControlLoop:
         if self._stale_since is not None:
             gap_s = sample.arrival_s - self._stale_since
             warn(f"telemetry back after a {gap_s:.2f} s gap: estimator re-initialized")
-            self.estimator = self._new_estimator(sample.state)
+            self.estimator = self._new_estimator(sample)
             self._stale_since, self.recovered_s = None, sample.arrival_s
-            fresh = True
+            fresh = False  # the estimator starts at it
         self._seq = sample.seq
+        self._sample_k = min(self._taken_at(sample), self._k)  # not after now, whatever delay_s
+        uplink = self.uplink_ticks
         x_hat, self._force = self.estimator.update(
-            sample.state if fresh else None, self._wrench, self.delay_ticks
+            sample.state if fresh else None, self._sample_k, self._k, uplink
         )
         ref_state, ref_wrench, ref_rate = self.plan.reference.window(
-            self.plan.index(self._k), self.window, self._force
+            self.plan.index(self._k + uplink), self.window, self._force
         )
         self.ref_state = ref_state[0]
         out = self.controller.command(x_hat, ref_state, ref_wrench, ref_rate)
@@ -269,7 +286,7 @@ class ControlLoop:
             signal.raise_signal(signal.SIGINT)
         self.output.send(out, time_us)
         self.sent += 1
-        self._wrench = out.wrench
+        self.estimator.sent(self._k, out.wrench)
         latency_s = time.monotonic() - sample.arrival_s if fresh else math.nan
         self._log(sample, out, cpu_s, late_s, latency_s)
 
@@ -282,7 +299,7 @@ class ControlLoop:
         self.ref_state = self.plan.reference.window(self.plan.index(self._k), 1)[0][0]
         self.output.send_safe(float(self.telemetry.sample.state[5]), time_us)
         self.sent += 1
-        self._wrench = self.hover
+        self.estimator.sent(self._k, self.hover)
 
     def _log(self, sample: Sample, out: ControlOutput | None, cpu_s: float, late_s, latency_s):
         if not self.flying:
@@ -296,7 +313,7 @@ class ControlLoop:
         else:
             shares = out.rotor_thrusts_n / self.vehicle.motor_thrust_max_n
             wrench, solve = out.wrench, (out.solve_ms, out.fallback, out.saturated)
-        ref = self.ref_state
+        ref = self.plan.reference.window(self.plan.index(self._sample_k), 1)[0][0]
         if self.recorder is not None:
             self.recorder.append(
                 (

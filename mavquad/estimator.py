@@ -74,11 +74,16 @@ class _Propagator:
 class OpenLoopLag(_Propagator):
     """No estimation: the measurement is the state, d = 0; rotor-lag states run open loop."""
 
-    def __init__(self, vehicle: Vehicle, model: DiscreteModel, initial_wrench):
+    def __init__(self, vehicle: Vehicle, model: DiscreteModel, initial_wrench, initial_state=None):
         super().__init__(vehicle, model)
         self.x = np.zeros(model.nx)
+        self.x[:NX] = 0.0 if initial_state is None else initial_state
         self.x[NX:] = initial_wrench if model.motor_lag else []
         self.force_ned = np.zeros(3)
+
+    def estimate(self):
+        """(state, force) as they stand."""
+        return self.x, self.force_ned
 
     def update(self, measurement: np.ndarray | None, wrench_command: np.ndarray):
         """(state estimate, force estimate) after a measurement (None: none arrived this tick,
@@ -124,6 +129,10 @@ class KalmanEstimator(_Propagator):
         if model.motor_lag:
             self.z[NX:nx] = initial_wrench
 
+    def estimate(self):
+        """(x̂, d̂) as they stand."""
+        return self.z[: self.nx], self.z[self.nx :]
+
     def update(self, measurement: np.ndarray | None, wrench_command: np.ndarray):
         """Predict over one period with last tick's command, correct with this measurement
         (None: none arrived this tick, predict only); returns (x̂, d̂)."""
@@ -139,22 +148,60 @@ class KalmanEstimator(_Propagator):
 
 
 class DelayCompensator:
-    """Runs an estimator at the time its measurements were taken and predicts the estimate
-    forward over the measured delay with the commands sent since (mav_control_rw #35).
+    """Runs an estimator on its measurements' own timeline and predicts the estimate to the tick
+    the next command acts at (mav_control_rw #35, each measurement placed by its time stamp).
 
-    At tick k the measurement describes tick k - d: the estimator is updated with the command
-    that acted then, and its estimate is carried over the last d commands to tick k.
+    Ticks count control periods on one clock.  The command sent at tick k acts on the vehicle
+    from k + uplink_ticks; a measurement is of the tick it was taken at, however late it came.
+    One of a tick the estimator has passed (out of order, or superseded) is dropped and counted.
     """
 
-    def __init__(self, estimator, max_delay_ticks: int = 100):
+    def __init__(self, estimator, tick: int, initial_wrench, max_ticks: int = 25):
         self.estimator = estimator
-        self._commands = deque(maxlen=max_delay_ticks + 1)
+        self.tick = tick  # the tick the estimator's state is of
+        self.max_ticks = max_ticks  # prediction horizon cap: past it, the estimator predicts on
+        self.dropped = 0  # measurements older than the estimator's state
+        self._x, self._force = estimator.estimate()
+        self._commands = deque([np.asarray(initial_wrench, dtype=float)], maxlen=4 * max_ticks)
+        self._next_tick = tick  # the tick the next command will be sent at
 
-    def update(self, measurement, wrench_command, delay_ticks: int = 0):
-        """(x̂, d̂) now, from a measurement `delay_ticks` periods old."""
+    def sent(self, tick: int, wrench_command) -> None:
+        """Note the command sent at tick; ticks skipped since held the command before."""
+        while self._next_tick < tick:
+            self._commands.append(self._commands[-1])
+            self._next_tick += 1
         self._commands.append(np.asarray(wrench_command, dtype=float))
-        delay = max(0, min(int(delay_ticks), len(self._commands) - 1))
-        x, force = self.estimator.update(measurement, self._commands[-1 - delay])
-        for k in range(len(self._commands) - delay, len(self._commands)):
-            x = self.estimator.predict(x, force, self._commands[k])
-        return x, force
+        self._next_tick = tick + 1
+
+    def update(self, measurement, measured_tick: int, now_tick: int, uplink_ticks: int = 0):
+        """(x̂, d̂) at now_tick + uplink_ticks, after a measurement of measured_tick (None: none
+        arrived)."""
+        if measurement is not None:
+            if measured_tick > self.tick:
+                self._advance(measured_tick - 1 - self.tick, uplink_ticks)
+                self._x, self._force = self.estimator.update(
+                    measurement, self._acting(self.tick, uplink_ticks)
+                )
+                self.tick += 1
+            else:
+                self.dropped += 1
+        target = now_tick + uplink_ticks
+        self._advance(target - self.max_ticks - self.tick, uplink_ticks)
+        x = self._x
+        for tick in range(self.tick, target):
+            x = self.estimator.predict(x, self._force, self._acting(tick, uplink_ticks))
+        return x, self._force
+
+    def _advance(self, ticks: int, uplink_ticks: int) -> None:
+        """Run the estimator on without measurements over ticks periods (none if ticks <= 0)."""
+        for _ in range(ticks):
+            self._x, self._force = self.estimator.update(
+                None, self._acting(self.tick, uplink_ticks)
+            )
+            self.tick += 1
+
+    def _acting(self, tick: int, uplink_ticks: int) -> np.ndarray:
+        """The command acting from tick to tick + 1: the one sent uplink_ticks before (the
+        oldest or newest kept, outside what was sent)."""
+        age = self._next_tick - 1 - (tick - uplink_ticks)
+        return self._commands[-1 - min(max(age, 0), len(self._commands) - 1)]

@@ -51,21 +51,20 @@ def fly(
     t_grid = np.arange(ticks + horizon + 1) * control_dt_s
     reference = flat_reference(vehicle, trajectory, t_grid, yaw_return_s)
     rows = np.zeros((ticks, len(LOG_COLUMNS)))
-    wrench_command = plant.wrench()
     thrust_max = vehicle.motor_thrust_max_n
     in_flight = deque()  # measurements on their way to the controller
-    compensator = DelayCompensator(estimator)
+    compensator = DelayCompensator(estimator, 0, plant.wrench())
     assumed_delay = measurement_delay_ticks if compensate_delay else 0
     started = time.perf_counter()
     for k in range(ticks):
         truth = plant.state
         in_flight.append(truth if sensors is None else sensors.measure(truth))
         measurement = in_flight.popleft() if len(in_flight) > measurement_delay_ticks else None
-        x_hat, force_hat = compensator.update(measurement, wrench_command, assumed_delay)
+        x_hat, force_hat = compensator.update(measurement, k - assumed_delay, k)
         ref_state, ref_wrench, ref_rate = reference.window(k, horizon + 1, force_hat)
         out = controller.command(x_hat, ref_state, ref_wrench, ref_rate)
         plant.command_rotor_thrusts(out.rotor_thrusts_n)
-        wrench_command = out.wrench
+        compensator.sent(k, out.wrench)
         rows[k] = (
             k * control_dt_s,
             *truth,

@@ -4,7 +4,9 @@ A `Telemetry` is the link's on_message callback.  It keeps only the newest ATTIT
 LOCAL_POSITION_NED (so a burst never queues up behind the control loop) and pairs them into a
 12-state measurement of `mavquad.model`, read straight from MAVLink's frames (PROTOCOL.md).
 A sample is complete when both messages carry the same time_boot_ms (mavquad-sitl stamps
-them together) or when each has been renewed since the last sample (PX4 stamps them apart).
+them together) or when each has been renewed since the last sample within PAIR_TOLERANCE_MS of
+each other (PX4 stamps them apart); of two renewed further apart the older waits for a newer
+partner, so a lost message never pairs its partner with a state a period later.
 It also keeps the autopilot's HEARTBEAT and landed state, passes its STATUSTEXTs on, hands
 COMMAND_ACKs to waiters, and times TIMESYNC round trips (answers to `timesync_request`, ts1
 echoed: the lowest of the last ROUND_TRIPS_KEPT is the link's round-trip delay, since a busy
@@ -32,6 +34,8 @@ LANDED_HOLD_S = 0.5  # ... for this long counts as landed, when the vehicle does
 LANDED_STATE_FRESH_S = 1.0  # an EXTENDED_SYS_STATE older than this is not believed
 RESTART_BACKSTEP_MS = 1000  # time_boot_ms going back by more than this: the vehicle restarted
 ROUND_TRIPS_KEPT = 5  # TIMESYNC round trips the delay estimate is the lowest of
+PAIR_TOLERANCE_MS = 5  # ATTITUDE and LOCAL_POSITION_NED this close in time describe one state
+TRANSITS_KEPT = 500  # samples the vehicle-to-our-clock offset is the lowest of (5 s at 100 Hz)
 
 
 @dataclass(frozen=True)
@@ -64,6 +68,7 @@ class Telemetry:
         self._acks: dict[int, asyncio.Future] = {}
         self._still_since: float | None = None
         self._round_trips: deque[float] = deque(maxlen=ROUND_TRIPS_KEPT)
+        self._transits_s: deque[float] = deque(maxlen=TRANSITS_KEPT)  # arrival - time_boot
         self.on_text = None  # called with the text of each STATUSTEXT from the autopilot
         self.restarts = 0  # times time_boot_ms went back by more than RESTART_BACKSTEP_MS
 
@@ -75,6 +80,12 @@ class Telemetry:
     def timesync_request(self, mav) -> object:
         """A TIMESYNC request stamped with our clock (ns), which the answer echoes in ts1."""
         return mav.timesync_encode(0, round(self.clock() * 1e9))
+
+    def fastest_arrival_s(self, sample: Sample) -> float:
+        """When sample would have arrived (our clock) on the fastest way any sample came lately:
+        its time_boot_ms plus the lowest arrival - time_boot_ms, so that one held up (a host
+        stall, a queue) is still placed at the time it was taken."""
+        return sample.time_boot_ms / 1e3 + min(self._transits_s)
 
     @property
     def armed(self) -> bool:
@@ -113,9 +124,16 @@ class Telemetry:
         att, pos = self._attitude, self._position
         if att is None or pos is None:
             return
-        same_time = att.time_boot_ms == pos.time_boot_ms
-        if not (same_time or (self._fresh_attitude and self._fresh_position)):
-            return
+        apart_ms = att.time_boot_ms - pos.time_boot_ms
+        if apart_ms != 0:
+            if not (self._fresh_attitude and self._fresh_position):
+                return
+            if abs(apart_ms) > PAIR_TOLERANCE_MS:  # the older one's partner was lost
+                if apart_ms > 0:
+                    self._fresh_position = False
+                else:
+                    self._fresh_attitude = False
+                return
         self._fresh_attitude = self._fresh_position = False
         state = np.array(
             [pos.x, pos.y, pos.z, att.roll, att.pitch, att.yaw, pos.vx, pos.vy, pos.vz]
@@ -125,7 +143,9 @@ class Telemetry:
         stamp = max(att.time_boot_ms, pos.time_boot_ms)
         if self.sample is not None and stamp < self.sample.time_boot_ms - RESTART_BACKSTEP_MS:
             self.restarts += 1
+            self._transits_s.clear()  # a new clock on the vehicle
         self.sample = Sample(state, stamp, self.clock(), seq)
+        self._transits_s.append(self.sample.arrival_s - stamp / 1e3)
         self._new_sample.set()
 
     async def wait_heartbeat(self, timeout_s: float):

@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 
 from mavquad.config import ControllerConfig
+from mavquad.estimator import DelayCompensator
 from mavquad.metrics import flight_metrics
+from mavquad.model import hover_wrench
 from mavquad.simulate import fly
 from mavquad.trajectories import Helix, Hover
 from mavquad.vehicle import load_vehicle
@@ -13,6 +15,7 @@ from sitl.wind import ConstantWind
 
 VEHICLE = load_vehicle()
 CONFIG = ControllerConfig()
+HOVER = hover_wrench(VEHICLE)
 
 
 def _fly(trajectory, seconds, config=CONFIG, **options):
@@ -39,3 +42,23 @@ def test_delay_compensation_restores_tracking():
         metrics[label] = flight_metrics(log, rmse_after_s=8.0)["rmse_m"]
     assert metrics["late"] > 5 * metrics["clean"]
     assert metrics["fixed"] < 2 * metrics["clean"]
+
+
+def test_a_late_measurement_is_fused_at_its_own_tick():
+    """One measurement, fused at the tick it was taken at whether it came at once or three
+    ticks late, gives the same estimate now; one older than the estimator's state is dropped."""
+    start = np.zeros(12)
+    start[:3] = (0.0, 0.0, -1.0)
+    measured = start.copy()
+    measured[0] = 0.05  # 5 cm from where the estimator starts
+    estimates = []
+    for arrives_at in (1, 4):
+        compensator = DelayCompensator(CONFIG.build_estimator(VEHICLE, start), 0, HOVER)
+        for k in range(1, 5):
+            x, _ = compensator.update(measured if k == arrives_at else None, 1, k)
+            compensator.sent(k, HOVER)
+        estimates.append(x)
+    np.testing.assert_allclose(estimates[0], estimates[1], atol=1e-9)
+    assert estimates[0][0] > 0.005  # the measurement moved it
+    compensator.update(measured, 0, 5)
+    assert compensator.dropped == 1

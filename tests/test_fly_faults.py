@@ -165,22 +165,22 @@ def test_unsigned_controller_is_not_heard_by_a_signing_sitl(tmp_path):
 HELIX = ("--duration", "8")  # one turn of the helix
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="known, issue 4 open: at 20 % loss + 20 ms each way the compensated helix stays "
-    "within 6 cm in most runs but sometimes diverges (RMSE of metres); the cause is not found",
-)
 def test_helix_through_loss_and_delay_with_compensation(tmp_path):
     """20 % loss and 20 ms each way, the delay measured by TIMESYNC and compensated over the
-    round trip: the helix is flown within 6 cm RMSE.  Measured: clean 0.004-0.005 m, impaired
-    0.026-0.034 m (not the 2x of clean first aimed at); uncompensated it diverges (1.9 m)."""
-    _, _, clean, _ = _fly_through_relay(tmp_path, "clean", "helix", (), HELIX)
+    round trip, each sample placed by its own time stamp: the helix is flown within 2x of the
+    clean run (measured: clean 0.3 mm, impaired 0.4-0.6 mm), or within 3 mm when a loaded
+    host's stalls (a held setpoint) add more than that; uncompensated it is metres."""
+    _, clean_summary, _, _ = _fly_through_relay(tmp_path, "clean", "helix", (), HELIX)
     impaired = ("--loss", "0.2", "--delay-ms", "20")
-    _, summary, metrics, _ = _fly_through_relay(tmp_path, "impaired", "helix", impaired, HELIX)
-    delay = summary["delay"]
-    print(f"helix RMSE clean {clean['rmse_m']:.4f} m, impaired {metrics['rmse_m']:.4f} m; {delay}")
-    assert clean["rmse_m"] <= 0.03
-    assert metrics["rmse_m"] <= 0.06
+    _, summary, _, _ = _fly_through_relay(tmp_path, "impaired", "helix", impaired, HELIX)
+    clean, rmse, delay = (
+        clean_summary["pattern"]["rmse_m"],
+        summary["pattern"]["rmse_m"],
+        summary["delay"],
+    )
+    print(f"helix RMSE clean {clean * 1e3:.2f} mm, impaired {rmse * 1e3:.2f} mm; {delay}")
+    assert clean <= 0.01
+    assert rmse <= max(2 * clean, 0.003)
     assert delay["source"] == "timesync"
     assert 35 <= delay["round_trip_ms"] <= 80  # 2 x 20 ms plus the hosts' own
     assert delay["compensated_ticks"] == round(delay["compensated_ms"] / 10)

@@ -241,6 +241,31 @@ def test_a_sample_pairs_attitude_and_position_of_one_time():
     assert telemetry.sample.seq == 2 and telemetry.sample.state[3] == pytest.approx(0.15)
 
 
+def test_a_lost_message_does_not_pair_its_partner_with_a_later_state():
+    telemetry = Telemetry(1, Clock())
+    telemetry.handle(attitude(10))
+    telemetry.handle(position(10))
+    telemetry.handle(position(20, z=-2.0))  # ATTITUDE of 20 ms was lost
+    telemetry.handle(attitude(30, roll=0.3))  # 10 ms from that position: they do not pair
+    assert telemetry.sample.seq == 1
+    telemetry.handle(position(30, z=-3.0))
+    assert telemetry.sample.seq == 2 and telemetry.sample.time_boot_ms == 30
+    assert telemetry.sample.state[2] == -3.0 and telemetry.sample.state[3] == pytest.approx(0.3)
+
+
+def test_a_held_up_sample_is_placed_at_the_time_it_was_taken():
+    clock = Clock()
+    telemetry = Telemetry(1, clock)
+    for ms in (10, 20, 30):  # 5 ms on the way at best
+        clock.now = 100.0 + ms / 1e3 + 0.005
+        telemetry.handle(attitude(ms))
+        telemetry.handle(position(ms))
+    clock.now += 0.050  # a stall: the next sample is read 50 ms late
+    telemetry.handle(attitude(40))
+    telemetry.handle(position(40))
+    assert telemetry.fastest_arrival_s(telemetry.sample) == pytest.approx(100.045)
+
+
 def test_other_senders_are_ignored():
     telemetry = Telemetry(1, Clock())
     gcs = MAV.heartbeat_encode(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
