@@ -19,8 +19,10 @@ Faults in flight: a vehicle that fails safe (still armed, out of our mode) after
 loss is taken back once telemetry returns: generic resumes EXTERNAL on our setpoints by itself,
 PX4 / ArduPilot get the mode request again (summary.json "retakes_s").  Out of our mode without
 a preceding loss means someone else took control: exit 1.  A vehicle whose time_boot_ms goes
-back by more than a second restarted: it is not flown again, exit 1 (a new `mavquad fly`
-takes it over).  The vehicle's state is judged on fresh telemetry only.
+back by more than a second restarted: that flight is over (its logs are written), the link is
+opened again and the whole handshake runs again, and the mission is flown from the start,
+logged in --log DIR/restart-N (at most --max-restarts times; then exit 1).  The vehicle's
+state is judged on fresh telemetry only.
 
 SIGINT / SIGTERM: land from where the vehicle is, disarm, write the logs, exit 0; a second
 signal disarms at once (forced).  Before arming a signal just ends the program.
@@ -124,6 +126,12 @@ def add_arguments(parser) -> None:
         help="round-trip delay to compensate, ms (default: measured by TIMESYNC, 0 unanswered)",
     )
     parser.add_argument(
+        "--max-restarts",
+        type=int,
+        default=1,
+        help="times a restarted vehicle is taken over again: handshake, then the mission anew",
+    )
+    parser.add_argument(
         "--signing-key",
         help="MAVLink 2 signing key file (32 bytes or 64 hex digits, mode 600): sign all we "
         "send, drop unsigned or badly signed packets",
@@ -137,16 +145,26 @@ def run_from_args(args) -> int:
         raise ValueError("--heartbeat-timeout-s must be > 0")
     if args.telemetry_delay_ms is not None and not 0 <= args.telemetry_delay_ms < 1000:
         raise ValueError("--telemetry-delay-ms must be in [0, 1000)")
+    if args.max_restarts < 0:
+        raise ValueError("--max-restarts must be >= 0")
     signing_key = load_key(args.signing_key) if args.signing_key else None
     vehicle = load_vehicle(args.vehicle)
     config = ControllerConfig(controller=args.controller, rate_hz=args.rate_hz)
     pattern = pattern_segments(args.trajectory, vehicle, config, args.duration)
     log_dir = Path(args.log or time.strftime("logs/fly-%Y%m%d-%H%M%S"))
     log_dir.mkdir(parents=True, exist_ok=True)
-    flight = Flight(args, vehicle, config, pattern, log_dir, signing_key)
-    code = asyncio.run(flight.run())
-    if flight.recorder is not None and flight.recorder.rows:
-        print(summarize(flight, log_dir))
+    flight_dir = log_dir
+    for restarts in range(args.max_restarts + 1):
+        if restarts:
+            flight_dir = log_dir / f"restart-{restarts}"
+            flight_dir.mkdir(exist_ok=True)
+            warn(f"the vehicle restarted: handshake again, then the mission anew in {flight_dir}")
+        flight = Flight(args, vehicle, config, pattern, flight_dir, signing_key)
+        code = asyncio.run(flight.run())
+        if flight.recorder is not None and flight.recorder.rows:
+            print(summarize(flight, flight_dir))
+        if not flight.vehicle_restarted:
+            break
     return code
 
 
@@ -174,6 +192,7 @@ class Flight:
         self.mission: Sequence | None = None
         self.signals = 0
         self.retakes_s: list[float] = []  # from a failsafe noticed to our mode again
+        self.vehicle_restarted = False  # its time_boot_ms went back in flight
         self._signalled = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
         self._loop_task: asyncio.Task | None = None
@@ -383,10 +402,8 @@ class Flight:
             if telemetry.stale(time.monotonic()):
                 continue  # judge the vehicle's state on fresh telemetry, not on a gap
             if telemetry.restarts:
-                raise FlightError(
-                    "the vehicle restarted (its time_boot_ms went back): it is not ours to fly "
-                    "any more; start mavquad fly again to take it over"
-                )
+                self.vehicle_restarted = True
+                raise FlightError("the vehicle restarted (its time_boot_ms went back)")
             in_mode = self._in_mode()
             if seen_in_mode and not in_mode:
                 if not telemetry.armed and self._landing_at_ground():

@@ -238,22 +238,29 @@ def _start_fly(port: int, log_dir, *extra) -> subprocess.Popen:
     )
 
 
-def test_restarted_sitl_is_detected_and_the_controller_exits_1(tmp_path):
+def test_a_restarted_sitl_is_taken_over_again_after_a_new_handshake(tmp_path):
     """kill -9 of the SITL in flight and a new one on the same port: its time_boot_ms starts
-    over, the controller says the vehicle restarted and exits 1 (it does not fly it again)."""
+    over; the controller notices, writes the first flight's logs, runs the handshake again and
+    flies the mission anew on the new vehicle, which it lands and disarms."""
     port = free_udp_port()
-    first_stats = tmp_path / "first.json"
+    first_stats, second_stats = tmp_path / "first.json", tmp_path / "second.json"
     sitl = start_sitl(port, "generic", False, None, "--stats-file", str(first_stats))
-    controller = _start_fly(port, tmp_path / "log", "--duration", "60")
+    log_dir = tmp_path / "log"
+    controller = _start_fly(port, log_dir, "--duration", "4")
     second = None
     try:
         _wait_for(first_stats, _flying, 30.0)
         sitl.send_signal(signal.SIGKILL)
         sitl.wait(timeout=10)
-        second = start_sitl(port, "generic", False)
-        _, err = controller.communicate(timeout=30)
-        assert controller.returncode == 1, err[-3000:]
-        assert "the vehicle restarted" in err
+        second = start_sitl(port, "generic", False, None, "--stats-file", str(second_stats))
+        _, err = controller.communicate(timeout=60)
+        assert controller.returncode == 0, err[-3000:]
+        assert "the vehicle restarted" in err and "handshake again" in err
+        after = json.loads((log_dir / "restart-1" / "summary.json").read_text())
+        assert after["pattern"]["rmse_m"] < 0.05
+        assert (log_dir / "flight.csv").stat().st_size > 0  # the first flight's log stays
+        stats = _wait_for(second_stats, lambda s: not s["armed"], 10.0)
+        assert stats["accepted"].get("setpoint", 0) > 100  # the new vehicle was flown
     finally:
         controller.kill()
         stop(sitl)
