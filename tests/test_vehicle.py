@@ -39,7 +39,7 @@ def test_a_file_path_loads(tmp_path):
     [
         (("mass_kg = 1.0", "mass_kg = -1.0"), "mass_kg must be > 0"),
         (("mass_kg = 1.0", ""), "missing field(s): mass_kg"),
-        (("frame = \"x\"", "frame = \"hex\""), "frame must be one of"),
+        (('frame = "x"', 'frame = "hex"'), "frame must be one of"),
         (("drag_area_m2 = 0.05", "drag_area_m2 = 0.05\ncolour = 1"), "unknown field(s): colour"),
         (("[0.01, 0.01, 0.018]", "[0.01, 0.01, 0.05]"), "triangle inequality"),
         (("[0.01, 0.01, 0.018]", "[0.01, 0.01]"), "inertia_kg_m2 must be 3 positive numbers"),

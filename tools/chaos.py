@@ -279,7 +279,7 @@ def table(results: dict) -> str:
                 else ""
             )
         lines.append(
-            f"| {name} | {rmse * 1e3:.1f} | {'' if ratio is None else f'{ratio:.2f}'} | {note} |"
+            f"| {name} | {rmse * 1e3:.2f} | {'' if ratio is None else f'{ratio:.2f}'} | {note} |"
             if rmse
             else f"| {name} | n/a | | {note} |"
         )
