@@ -16,14 +16,10 @@ from pathlib import Path
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavquad.loopback import free_udp_port
+
 ROOT = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 15.0  # first HEARTBEAT; imports alone take ~0.5 s on an idle machine
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def sitl_command(*args: str) -> list[str]:

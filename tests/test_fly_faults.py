@@ -15,24 +15,12 @@ import time
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
-from test_integration import PYTHON, fly_command, free_udp_port, start_sitl, stop
+from test_integration import PYTHON, fly_command, start_sitl
 
+from mavquad.loopback import free_udp_port, stop
 from mavquad.telemetry import Telemetry
 
 FLY_TIMEOUT_S = 120
-
-
-def _sitl_has(flag: str) -> bool:
-    """Whether this checkout's SITL knows a command-line flag (the SITL side grows meanwhile)."""
-    done = subprocess.run(
-        [PYTHON, "-m", "sitl.cli", "--help"], capture_output=True, text=True, check=False
-    )
-    return flag in done.stdout
-
-
-NEEDS_SIGNING = pytest.mark.skipif(
-    not _sitl_has("--signing-key"), reason="the SITL has no --signing-key yet"
-)
 
 
 def _key_file(tmp_path):
@@ -125,7 +113,6 @@ def test_bad_signing_key_is_one_line_and_exit_2(tmp_path):
     assert key.read_text().strip() not in done.stderr
 
 
-@NEEDS_SIGNING
 def test_signed_lockstep_hover(tmp_path):
     """Both sides sign with one key: the flight goes through, nothing is rejected, and the key
     appears in neither the output nor the logs."""
@@ -149,7 +136,6 @@ def test_signed_lockstep_hover(tmp_path):
     assert not any(bytes.fromhex(secret) in f.read_bytes() for f in log_dir.iterdir())
 
 
-@NEEDS_SIGNING
 def test_unsigned_controller_is_not_heard_by_a_signing_sitl(tmp_path):
     """Without the key the controller's commands are dropped: no arming, exit 1 (not a hang)."""
     port = free_udp_port()

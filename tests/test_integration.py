@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -17,13 +16,9 @@ import time
 import pytest
 from pymavlink import mavutil
 
+from mavquad.loopback import free_udp_port, stop
+
 PYTHON = sys.executable
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_sitl(port: int, profile: str, lockstep: bool, gcs_port: int | None = None, *extra):
@@ -65,17 +60,6 @@ def fly_command(port: int, log_dir, trajectory: str, lockstep: bool, *extra):
         *(["--lockstep"] if lockstep else []),
         *extra,
     ]
-
-
-def stop(process: subprocess.Popen) -> int:
-    if process.poll() is None:
-        process.send_signal(signal.SIGTERM)
-        try:
-            process.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-    return process.returncode
 
 
 def fly(tmp_path, profile: str, trajectory: str, lockstep: bool) -> tuple[dict, dict]:

@@ -17,6 +17,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mavquad import link as link_module
 from mavquad.link import LinkError, MavLink
+from mavquad.loopback import free_udp_port
 
 KEY = bytes.fromhex("8f3c1ad95be2470c66a1d0e4b9f27c3185d40e6fa2b7c91e03d5f8a6b4c27e19")
 HEARTBEAT = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
@@ -69,12 +70,6 @@ async def exchange(sender: MavLink, receiver: MavLink, custom_mode: int, timeout
         if msg is not None:
             return msg
     raise AssertionError(f"no HEARTBEAT {custom_mode} arrived")
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 # --- transports ----------------------------------------------------------------------------

@@ -8,7 +8,9 @@ from __future__ import annotations
 import asyncio
 
 import pytest
-from sitl_harness import Sitl, free_udp_port
+from sitl_harness import Sitl
+
+from mavquad.loopback import free_udp_port
 
 mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio", reason="the mavsdk package is not installed")
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402

@@ -9,7 +9,9 @@ import time
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
-from sitl_harness import ROOT, Client, free_udp_port, sitl_command, start
+from sitl_harness import ROOT, Client, sitl_command, start
+
+from mavquad.loopback import free_udp_port
 
 ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 HOVER_THRUST = 13.533 / 27.086  # default vehicle: weight / (4 x rotor max thrust)

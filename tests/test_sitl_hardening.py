@@ -22,8 +22,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
-from sitl_harness import ROOT, Client, Sender, Sitl, free_udp_port, sitl_command, start, wait_stats
+from sitl_harness import ROOT, Client, Sender, Sitl, sitl_command, start, wait_stats
 
+from mavquad.loopback import free_udp_port
 from mavquad.vehicle import load_vehicle
 from sitl.config import SitlConfig
 from sitl.physics import Plant

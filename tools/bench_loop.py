@@ -1,4 +1,5 @@
 """Benchmark `mavquad fly` against a real `mavquad-sitl` over UDP on 127.0.0.1; prints JSON.
+from mavquad.loopback import free_udp_port
 
     python tools/bench_loop.py --json            # full run (about 3 minutes)
     python tools/bench_loop.py --json --quick    # a fast check (about 40 s)
@@ -21,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -32,6 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mavquad.config import ControllerConfig  # noqa: E402
+from mavquad.loopback import free_udp_port  # noqa: E402
 from mavquad.trajectories import mission, pattern_segments  # noqa: E402
 from mavquad.vehicle import load_vehicle  # noqa: E402
 
@@ -40,12 +41,6 @@ DEADLINE_SHARE = 0.999
 CLOCK_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 STALL_MS = 2.0  # a busy loop that does not run for this long was kept off the CPU
 POLL_S = 0.2
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def cpu_s(pid: int) -> float | None:

@@ -12,19 +12,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
+from mavquad.loopback import free_udp_port, stop
+
 BIN = Path(sys.executable).parent
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def main() -> int:
@@ -73,11 +67,7 @@ def main() -> int:
             print("$ " + " ".join(fly_cmd), flush=True)
             flown = subprocess.run(fly_cmd, check=False)
         finally:
-            sitl.send_signal(signal.SIGTERM)
-            try:
-                sitl.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                sitl.kill()
+            stop(sitl, timeout_s=10)
     if flown.returncode != 0:
         print(
             f"demo: mavquad fly exited with {flown.returncode}; see {out}/sitl.log", file=sys.stderr
