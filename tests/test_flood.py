@@ -1,0 +1,79 @@
+"""A flood of junk at the SITL's offboard port while the controller flies the helix in real time
+(issue 4): no crash, no stall, nothing of it applied, and the helix within 1.5x of a clean run.
+
+tools/flood.py sends 10 000 datagrams a second for 30 s: random bytes, truncated, oversized and
+bad-CRC frames, MAVLink 1, unknown ids, commands for other systems, NaN and out-of-range
+setpoints, wrongly signed frames (its docstring).  Measured (tools/chaos.py): clean 0.36 mm,
+flooded 0.36 mm.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from test_integration import fly_command, start_sitl
+
+from mavquad.loopback import free_udp_port, stop
+
+FLOOD_RATE, FLOOD_S = 10_000, 30.0
+FLOODED_HELIX_S = FLOOD_S + 2.0  # take-off (~2 s) and the helix, all under the flood
+RMSE_FLOOR_M = 0.002  # 1.5x of clean is < 1 mm: a loaded host's stall may add this much
+
+
+def _fly_helix(tmp_path, name: str, helix_s: float, flood: bool) -> tuple[dict, dict, dict]:
+    """(controller summary, SITL stats, flood report) of one real-time helix."""
+    port, sitl_port = free_udp_port(), free_udp_port()
+    stats_file, log_dir = tmp_path / f"{name}-sitl.json", tmp_path / name
+    sitl = start_sitl(
+        port, "generic", False, None, "--offboard-source-port", str(sitl_port),
+        "--stats-file", str(stats_file),
+    )  # fmt: skip
+    flooder, report = None, {}
+    try:
+        controller = subprocess.Popen(
+            fly_command(port, log_dir, "helix", False, "--duration", str(helix_s)),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        if flood:
+            flooder = subprocess.Popen(
+                [sys.executable, "tools/flood.py", f"127.0.0.1:{sitl_port}", "--json"]
+                + ["--rate", str(FLOOD_RATE), "--seconds", str(FLOOD_S)],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+        _, err = controller.communicate(timeout=helix_s + 90)
+        if flooder is not None:
+            out, flood_err = flooder.communicate(timeout=60)
+            assert flooder.returncode == 0, flood_err
+            report = json.loads(out)
+    finally:
+        if flooder is not None:
+            stop(flooder)
+        sitl_rc = stop(sitl)
+    assert controller.returncode == 0, err[-3000:]
+    assert sitl_rc == 0
+    summary = json.loads((log_dir / "summary.json").read_text())
+    return summary, json.loads(stats_file.read_text()), report
+
+
+def test_helix_under_a_flood_of_junk(tmp_path):
+    clean, _, _ = _fly_helix(tmp_path, "clean", 8.0, flood=False)
+    flooded, sitl, report = _fly_helix(tmp_path, "flood", FLOODED_HELIX_S, flood=True)
+    clean_m, flooded_m = clean["pattern"]["rmse_m"], flooded["pattern"]["rmse_m"]
+    print(
+        f"helix RMSE clean {clean_m * 1e3:.2f} mm, flooded {flooded_m * 1e3:.2f} mm; sent "
+        f"{report['sent']} at {report['rate_achieved']}/s; SITL rejected {sitl['rejected']}"
+    )
+    assert report["sent"] >= 0.95 * FLOOD_RATE * FLOOD_S and report["send_errors"] == 0
+    # no stall: the vehicle's telemetry never paused long enough to count as stale
+    assert flooded["stale_episodes"] == 0 and flooded["safe_ticks"] == 0
+    # none of it applied: refused by kind, and the flight went on as flown
+    rejected = sitl["rejected"]
+    assert sum(rejected["setpoint"].values()) > 1000 and sum(rejected["command"].values()) > 1000
+    assert sitl["final"] and not sitl["armed"]
+    assert flooded_m <= max(1.5 * clean_m, RMSE_FLOOR_M)
