@@ -66,6 +66,27 @@ def euler_from_quaternion(q: tuple[float, float, float, float]) -> tuple[float, 
     return roll, pitch, yaw
 
 
+def quaternion_multiply(a, b) -> tuple[float, float, float, float]:
+    """Hamilton product a * b of (w, x, y, z) quaternions."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
+def quaternion_from_rotation_vector(v) -> tuple[float, float, float, float]:
+    """(w, x, y, z) of the rotation by |v| rad about v."""
+    angle = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    if angle < 1e-12:
+        return (1.0, 0.0, 0.0, 0.0)
+    s = math.sin(angle / 2) / angle
+    return (math.cos(angle / 2), v[0] * s, v[1] * s, v[2] * s)
+
+
 def tilt_rad(roll: float, pitch: float) -> float:
     """Angle between body z and world z."""
     return math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch))))

@@ -35,6 +35,7 @@ input or no vehicle.
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import contextlib
 import json
@@ -126,6 +127,12 @@ def add_arguments(parser) -> None:
         help="round-trip delay to compensate, ms (default: measured by TIMESYNC, 0 unanswered)",
     )
     parser.add_argument(
+        "--attitude-p",
+        type=_gains,
+        help="with --output attitude: the autopilot's attitude P gains ROLL,PITCH,YAW in 1/s "
+        "(default: PX4's MC_ROLL_P, MC_PITCH_P, MC_YAW_P, 6.5,6.5,2.8)",
+    )
+    parser.add_argument(
         "--max-restarts",
         type=int,
         default=1,
@@ -136,6 +143,17 @@ def add_arguments(parser) -> None:
         help="MAVLink 2 signing key file (32 bytes or 64 hex digits, mode 600): sign all we "
         "send, drop unsigned or badly signed packets",
     )
+
+
+def _gains(text: str) -> tuple[float, float, float]:
+    """Three positive numbers, comma-separated (argparse type)."""
+    try:
+        gains = tuple(float(part) for part in text.split(","))
+    except ValueError:
+        gains = ()
+    if len(gains) != 3 or not all(0 < g < math.inf for g in gains):
+        raise argparse.ArgumentTypeError(f"want three positive numbers ROLL,PITCH,YAW: {text!r}")
+    return gains
 
 
 def run_from_args(args) -> int:
@@ -318,7 +336,9 @@ class Flight:
             self.config, floor_altitude_m=-(self.home[2] + LANDING_BELOW_M)
         )
         self.mission = mission(self.pattern, self.home, first.state[5], args.takeoff_altitude_m)
-        output = make_output(self.output_name, self.link, self.vehicle, args.target_system)
+        output = make_output(
+            self.output_name, self.link, self.vehicle, args.target_system, args.attitude_p
+        )
         self.recorder = CsvRecorder(self.log_dir / "flight.csv", FLIGHT_COLUMNS)
         self.loop = ControlLoop(
             self.telemetry,

@@ -13,10 +13,13 @@ normalization (PROTOCOL.md):
   reaches a setpoint through its motors' lag, which our model already spent once between the
   torque and ω⁺; without the lead the loop carries that lag twice (in mavquad-sitl's px4
   profile the paper's step then tilts past 70° instead of 43°).
-- ``attitude``: SET_ATTITUDE_TARGET with the predicted attitude (one tick ahead) as a
-  quaternion and thrust, rates ignored.  The autopilot's attitude loop (PX4's MC_ROLL_P) then
-  adds a lag of about 1 / P that the model does not know: hover and gentle moves fly, the
-  paper's step does not (in mavquad-sitl's px4 profile, P = 4.4/s, it overshoots 265 %).
+- ``attitude``: SET_ATTITUDE_TARGET with an attitude as a quaternion and thrust, rates
+  ignored.  The autopilot's attitude loop is P on the attitude error (PX4's MC_ROLL_P, ...):
+  rate setpoint = P (q_sp - q).  Sending the predicted attitude itself would add a lag of
+  1 / P that the model does not know (the paper's step then overshoots 265 % in mavquad-sitl's
+  px4 profile); so the attitude sent is the predicted one turned by ω / P (body axes), with ω
+  the rates the ``rates`` output would send: the P loop then asks for those rates.  P must be the
+  autopilot's (`--attitude-p`, PX4's defaults unless told).
 
 Each also has a safe command for when telemetry goes stale: hover thrust, no torque
 (actuator) or level attitude at the last heading (both SET_ATTITUDE_TARGET adapters).
@@ -45,7 +48,11 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavquad.control import ControlOutput
-from mavquad.frames import quaternion_from_euler
+from mavquad.frames import (
+    quaternion_from_euler,
+    quaternion_from_rotation_vector,
+    quaternion_multiply,
+)
 from mavquad.link import MavLink
 from mavquad.mixer import Mixer
 from mavquad.model import hover_wrench
@@ -61,6 +68,7 @@ _IGNORE_RATES = (
 _IGNORE_ATTITUDE = mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 _IDENTITY = (1.0, 0.0, 0.0, 0.0)
 _CONTROLS_MIN = np.array([-1.0, -1.0, -1.0, 0.0])  # roll, pitch, yaw torque; thrust
+PX4_ATTITUDE_P = (6.5, 6.5, 2.8)  # 1/s: PX4's MC_ROLL_P, MC_PITCH_P, MC_YAW_P defaults
 
 
 @dataclass(frozen=True)
@@ -162,22 +170,36 @@ class RatesOutput(AttitudeTargetOutput):
 
     def send(self, out: ControlOutput, time_us: int) -> None:
         thrust = float(self.mixer.normalize(out.wrench)[3])
-        rates = out.predicted_state[9:12] + self.lead * out.wrench[1:]
-        self._send(time_us, _IGNORE_ATTITUDE, _IDENTITY, rates, thrust)
+        self._send(time_us, _IGNORE_ATTITUDE, _IDENTITY, self.wanted(out), thrust)
+
+    def wanted(self, out: ControlOutput) -> np.ndarray:
+        """Body rates to ask for (rad/s): the predicted ones, led by the motor lag."""
+        return out.predicted_state[9:12] + self.lead * out.wrench[1:]
 
 
 class AttitudeOutput(AttitudeTargetOutput):
-    """SET_ATTITUDE_TARGET: the predicted attitude as a quaternion and collective thrust."""
+    """SET_ATTITUDE_TARGET: the attitude whose error the autopilot's P loop turns into the
+    rates the rates output would send, as a quaternion, and collective thrust."""
 
     name = "attitude"
 
+    def __init__(self, link: MavLink, vehicle: Vehicle, target: int, attitude_p=None):
+        super().__init__(link, vehicle, target)
+        self.rates = RatesOutput(link, vehicle, target)
+        self.attitude_p = np.asarray(attitude_p or PX4_ATTITUDE_P, dtype=float)
+
     def send(self, out: ControlOutput, time_us: int) -> None:
         thrust = float(self.mixer.normalize(out.wrench)[3])
-        q = quaternion_from_euler(*out.predicted_state[3:6])
+        predicted = quaternion_from_euler(*out.predicted_state[3:6])
+        ahead = quaternion_from_rotation_vector(self.rates.wanted(out) / self.attitude_p)
+        q = quaternion_multiply(predicted, ahead)  # turned by ω / P in body axes
         self._send(time_us, _IGNORE_RATES, q, (0.0, 0.0, 0.0), thrust)
 
 
-def make_output(name: str, link: MavLink, vehicle: Vehicle, target: int) -> Output:
-    """The adapter called name (one of OUTPUTS) for vehicle, addressed to system target."""
-    kinds = {k.name: k for k in (ActuatorOutput, RatesOutput, AttitudeOutput)}
+def make_output(name: str, link: MavLink, vehicle: Vehicle, target: int, attitude_p=None) -> Output:
+    """The adapter called name (one of OUTPUTS) for vehicle, addressed to system target;
+    attitude_p: the autopilot's attitude P gains (roll, pitch, yaw; 1/s) for ``attitude``."""
+    if name == AttitudeOutput.name:
+        return AttitudeOutput(link, vehicle, target, attitude_p)
+    kinds = {k.name: k for k in (ActuatorOutput, RatesOutput)}
     return kinds[name](link, vehicle, target)

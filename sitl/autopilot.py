@@ -19,6 +19,7 @@ from mavquad.frames import (
     euler_from_quaternion,
     euler_from_rotation,
     quaternion_from_euler,
+    quaternion_multiply,
     rotation_body_to_ned,
 )
 from mavquad.mixer import Mixer
@@ -79,18 +80,6 @@ def gains_for_vehicle(vehicle: Vehicle, mixer: Mixer | None = None) -> Gains:
         climb_max_mps=1.5,
         descent_max_mps=1.0,
         tilt_max_rad=math.radians(35.0),
-    )
-
-
-def quaternion_multiply(a: Quat, b: Quat) -> Quat:
-    """Hamilton product a * b."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
     )
 
 

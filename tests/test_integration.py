@@ -17,6 +17,8 @@ import pytest
 from pymavlink import mavutil
 
 from mavquad.loopback import free_udp_port, stop
+from mavquad.vehicle import load_vehicle
+from sitl.autopilot import gains_for_vehicle
 
 PYTHON = sys.executable
 
@@ -62,12 +64,12 @@ def fly_command(port: int, log_dir, trajectory: str, lockstep: bool, *extra):
     ]
 
 
-def fly(tmp_path, profile: str, trajectory: str, lockstep: bool) -> tuple[dict, dict]:
+def fly(tmp_path, profile: str, trajectory: str, lockstep: bool, *extra) -> tuple[dict, dict]:
     port = free_udp_port()
     sitl = start_sitl(port, profile, lockstep)
     try:
         done = subprocess.run(
-            fly_command(port, tmp_path, trajectory, lockstep),
+            fly_command(port, tmp_path, trajectory, lockstep, *extra),
             capture_output=True,
             text=True,
             timeout=300,
@@ -91,10 +93,6 @@ def test_step_over_mavlink(tmp_path, profile, lockstep):
     # lockstep is deterministic; real time shares two cores with whatever else runs, so a
     # late tick now and then is allowed for
     rise_s, settle_s, overshoot_pct = (0.7, 1.3, 2.0) if lockstep else (0.8, 2.5, 5.0)
-    if profile == "px4" and not lockstep:
-        # a body-rate setpoint held through a host stall (this machine stalls processes for up
-        # to ~50 ms) keeps turning the vehicle: overshoot here ranges 1-16 %; it must still settle
-        settle_s, overshoot_pct = 3.0, 30.0
     for axis, step in summary["step"].items():
         assert step["rise_s"] <= rise_s, axis
         assert step["settle_s"] <= settle_s, axis
@@ -102,6 +100,19 @@ def test_step_over_mavlink(tmp_path, profile, lockstep):
     assert metrics["max_tilt_deg"] <= 46.0
     if lockstep:
         assert summary["missed_deadlines"] == 0
+
+
+def test_step_with_attitude_setpoints_through_the_px4_loops(tmp_path):
+    """--output attitude, told the px4 profile's attitude P gains: the P loop asks for the rates
+    the rates output would send, so the step flies as with rates (measured overshoot 1.3 %)."""
+    gains = ",".join(f"{p:.6g}" for p in gains_for_vehicle(load_vehicle()).attitude_p)
+    summary, metrics = fly(
+        tmp_path, "px4", "step", True, "--output", "attitude", "--attitude-p", gains
+    )
+    assert summary["output"] == "attitude"
+    for axis, step in summary["step"].items():
+        assert step["settle_s"] <= 1.3 and step["overshoot_pct"] <= 2.5, axis
+    assert metrics["max_tilt_deg"] <= 46.0
 
 
 @pytest.mark.parametrize("profile", ["generic", "px4"])

@@ -33,6 +33,7 @@ from mavquad.trajectories import (
     pattern_segments,
 )
 from mavquad.vehicle import load_vehicle
+from sitl.autopilot import AttitudeController, gains_for_vehicle
 
 VEHICLE = load_vehicle("default")
 CONFIG = ControllerConfig()
@@ -168,12 +169,21 @@ def test_rates_output_leads_the_predicted_rates_by_the_motor_lag():
     assert msg.thrust == pytest.approx(thrust, rel=1e-6)
 
 
-def test_attitude_output_sends_the_predicted_attitude():
-    output, sent = adapter("attitude")
-    output.send(command(), 0)
-    [msg] = sent
-    assert msg.type_mask == 7  # body rates ignored
-    assert np.allclose(msg.q, quaternion_from_euler(0.1, -0.2, 0.3), atol=1e-6)
+def test_attitude_output_makes_the_autopilots_p_loop_ask_for_the_rates_output():
+    """The SITL's own attitude loop (PX4's P on the quaternion error), given the attitude sent
+    and the predicted attitude, asks for the rates the rates output sends (within 5 %: PX4's
+    loop corrects the tilt first and weighs the heading by yaw P / roll P)."""
+    gains = gains_for_vehicle(VEHICLE)
+    sent = []
+    link = SimpleNamespace(mav=mavlink2.MAVLink(None, 1, 191), send=sent.append)
+    out = command()
+    make_output("attitude", link, VEHICLE, 1, gains.attitude_p).send(out, 0)
+    make_output("rates", link, VEHICLE, 1).send(out, 0)
+    attitude_msg, rates_msg = sent
+    assert attitude_msg.type_mask == 7  # body rates ignored
+    asked = AttitudeController(gains).rate_setpoint(tuple(attitude_msg.q), (0.1, -0.2, 0.3))
+    wanted = (rates_msg.body_roll_rate, rates_msg.body_pitch_rate, rates_msg.body_yaw_rate)
+    np.testing.assert_allclose(asked, wanted, rtol=0.05, atol=0.01)
 
 
 @pytest.mark.parametrize("name", ["rates", "attitude"])
