@@ -58,7 +58,7 @@ from mavquad.outputs import OUTPUTS, Autopilot, autopilot_for, make_output
 from mavquad.recorder import CsvRecorder
 from mavquad.report import report
 from mavquad.signing import load_key
-from mavquad.telemetry import ONBOARD_COMPONENT, Telemetry
+from mavquad.telemetry import AUTOPILOT_COMPONENT, ONBOARD_COMPONENT, Telemetry
 from mavquad.trajectories import (
     LANDING_BELOW_M,
     PATTERNS,
@@ -74,6 +74,7 @@ PRESTREAM_S = 1.0  # setpoints stream this long before mode switch and arming (P
 MODE_TIMEOUT_S = 5.0
 ARM_TIMEOUT_S = 3.5  # as MAVSDK: three tries, 0.5 s apart (here 0.25 s doubling)
 STREAM_ACK_TIMEOUT_S = 1.0  # SET_MESSAGE_INTERVAL is only a request: no ACK is not an error
+PARAM_TIMEOUT_S = 1.0  # for the parameters asked for; those untold take their defaults
 LANDED_TIMEOUT_S = 5.0  # after the landing reference ends, disarm even without touchdown
 EXTENDED_SYS_STATE_HZ = 5.0
 SUPERVISOR_PERIOD_S = 0.05
@@ -130,7 +131,7 @@ def add_arguments(parser) -> None:
         "--attitude-p",
         type=_gains,
         help="with --output attitude: the autopilot's attitude P gains ROLL,PITCH,YAW in 1/s "
-        "(default: PX4's MC_ROLL_P, MC_PITCH_P, MC_YAW_P, 6.5,6.5,2.8)",
+        "(default: read from its parameters, e.g. PX4's MC_ROLL_P, MC_PITCH_P, MC_YAW_P)",
     )
     parser.add_argument(
         "--max-restarts",
@@ -336,8 +337,11 @@ class Flight:
             self.config, floor_altitude_m=-(self.home[2] + LANDING_BELOW_M)
         )
         self.mission = mission(self.pattern, self.home, first.state[5], args.takeoff_altitude_m)
+        attitude_p = args.attitude_p
+        if self.output_name == "attitude" and attitude_p is None:
+            attitude_p = await self._before_take_off(self._read_attitude_p())
         output = make_output(
-            self.output_name, self.link, self.vehicle, args.target_system, args.attitude_p
+            self.output_name, self.link, self.vehicle, args.target_system, attitude_p
         )
         self.recorder = CsvRecorder(self.log_dir / "flight.csv", FLIGHT_COLUMNS)
         self.loop = ControlLoop(
@@ -352,6 +356,22 @@ class Flight:
         )
         self._loop_task = asyncio.create_task(self.loop.run())
         self._tasks.append(self._loop_task)
+
+    async def _read_attitude_p(self) -> tuple[float, float, float]:
+        """The autopilot's attitude P gains from its parameters, defaults for those untold."""
+        defaults = self.autopilot.attitude_p
+        for name in defaults:
+            self.link.send(
+                self.link.mav.param_request_read_encode(
+                    self.args.target_system, AUTOPILOT_COMPONENT, name.encode(), -1
+                )
+            )
+        told = await self.telemetry.wait_parameters(tuple(defaults), PARAM_TIMEOUT_S)
+        gains = {name: told.get(name, default) for name, default in defaults.items()}
+        untold = [name for name in defaults if name not in told]
+        text = ", ".join(f"{name} {value:g}" for name, value in gains.items())
+        warn(f"attitude P gains {text}" + (f" ({', '.join(untold)}: default)" if untold else ""))
+        return tuple(gains.values())
 
     async def _take_off(self) -> None:
         """Stream setpoints for PRESTREAM_S, switch to the offboard mode and arm (in the order

@@ -18,8 +18,9 @@ normalization (PROTOCOL.md):
   rate setpoint = P (q_sp - q).  Sending the predicted attitude itself would add a lag of
   1 / P that the model does not know (the paper's step then overshoots 265 % in mavquad-sitl's
   px4 profile); so the attitude sent is the predicted one turned by ω / P (body axes), with ω
-  the rates the ``rates`` output would send: the P loop then asks for those rates.  P must be the
-  autopilot's (`--attitude-p`, PX4's defaults unless told).
+  the rates the ``rates`` output would send: the P loop then asks for those rates.  P must be
+  the autopilot's: `--attitude-p`, or read from its parameters (PX4 MC_ROLL_P, MC_PITCH_P,
+  MC_YAW_P; ArduPilot ATC_ANG_RLL_P, ...), or their defaults when it does not answer.
 
 Each also has a safe command for when telemetry goes stale: hover thrust, no torque
 (actuator) or level attitude at the last heading (both SET_ATTITUDE_TARGET adapters).
@@ -68,7 +69,9 @@ _IGNORE_RATES = (
 _IGNORE_ATTITUDE = mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 _IDENTITY = (1.0, 0.0, 0.0, 0.0)
 _CONTROLS_MIN = np.array([-1.0, -1.0, -1.0, 0.0])  # roll, pitch, yaw torque; thrust
-PX4_ATTITUDE_P = (6.5, 6.5, 2.8)  # 1/s: PX4's MC_ROLL_P, MC_PITCH_P, MC_YAW_P defaults
+# the attitude loop's P gains (roll, pitch, yaw; 1/s): parameter names and defaults
+PX4_ATTITUDE_P = {"MC_ROLL_P": 6.5, "MC_PITCH_P": 6.5, "MC_YAW_P": 2.8}
+ARDUPILOT_ATTITUDE_P = {"ATC_ANG_RLL_P": 4.5, "ATC_ANG_PIT_P": 4.5, "ATC_ANG_YAW_P": 4.5}
 
 
 @dataclass(frozen=True)
@@ -81,13 +84,24 @@ class Autopilot:
     mode_params: tuple[float, float]  # DO_SET_MODE param2, param3
     custom_mode: int  # HEARTBEAT custom_mode while in that mode
     arm_first: bool  # arm, then switch mode (else switch, then arm)
+    attitude_p: dict[str, float]  # attitude P gain parameters (roll, pitch, yaw) and defaults
 
 
 AUTOPILOTS = {
-    mavlink2.MAV_AUTOPILOT_GENERIC: Autopilot("generic", "actuator", "EXTERNAL", (1, 0), 1, True),
-    mavlink2.MAV_AUTOPILOT_PX4: Autopilot("px4", "rates", "OFFBOARD", (6, 0), 6 << 16, False),
+    mavlink2.MAV_AUTOPILOT_GENERIC: Autopilot(
+        "generic",
+        "actuator",
+        "EXTERNAL",
+        (1, 0),
+        1,
+        True,
+        PX4_ATTITUDE_P,  # mavquad-sitl's
+    ),
+    mavlink2.MAV_AUTOPILOT_PX4: Autopilot(
+        "px4", "rates", "OFFBOARD", (6, 0), 6 << 16, False, PX4_ATTITUDE_P
+    ),
     mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA: Autopilot(
-        "ardupilot", "rates", "GUIDED_NOGPS", (20, 0), 20, False
+        "ardupilot", "rates", "GUIDED_NOGPS", (20, 0), 20, False, ARDUPILOT_ATTITUDE_P
     ),
 }
 
@@ -186,7 +200,7 @@ class AttitudeOutput(AttitudeTargetOutput):
     def __init__(self, link: MavLink, vehicle: Vehicle, target: int, attitude_p=None):
         super().__init__(link, vehicle, target)
         self.rates = RatesOutput(link, vehicle, target)
-        self.attitude_p = np.asarray(attitude_p or PX4_ATTITUDE_P, dtype=float)
+        self.attitude_p = np.asarray(attitude_p or tuple(PX4_ATTITUDE_P.values()), dtype=float)
 
     def send(self, out: ControlOutput, time_us: int) -> None:
         thrust = float(self.mixer.normalize(out.wrench)[3])

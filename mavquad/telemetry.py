@@ -70,6 +70,8 @@ class Telemetry:
         self._round_trips: deque[float] = deque(maxlen=ROUND_TRIPS_KEPT)
         self._transits_s: deque[float] = deque(maxlen=TRANSITS_KEPT)  # arrival - time_boot
         self.on_text = None  # called with the text of each STATUSTEXT from the autopilot
+        self.parameters: dict[str, float] = {}  # PARAM_VALUE answers, by name
+        self._new_parameter = asyncio.Event()
         self.restarts = 0  # times time_boot_ms went back by more than RESTART_BACKSTEP_MS
 
     @property
@@ -108,6 +110,9 @@ class Telemetry:
             self._pair()
         elif kind == "EXTENDED_SYS_STATE":
             self.landed_state, self._landed_state_s = msg.landed_state, self.clock()
+        elif kind == "PARAM_VALUE":
+            self.parameters[msg.param_id] = float(msg.param_value)
+            self._new_parameter.set()
         elif kind == "STATUSTEXT":
             if self.on_text is not None:
                 self.on_text(msg.text)
@@ -147,6 +152,14 @@ class Telemetry:
         self.sample = Sample(state, stamp, self.clock(), seq)
         self._transits_s.append(self.sample.arrival_s - stamp / 1e3)
         self._new_sample.set()
+
+    async def wait_parameters(self, names, timeout_s: float) -> dict[str, float]:
+        """Those of names the vehicle has told (by timeout_s at the latest)."""
+        deadline = self.clock() + timeout_s
+        while not all(n in self.parameters for n in names) and self.clock() < deadline:
+            self._new_parameter.clear()
+            await self._wait(self._new_parameter, deadline - self.clock())
+        return {n: self.parameters[n] for n in names if n in self.parameters}
 
     async def wait_heartbeat(self, timeout_s: float):
         """The first autopilot HEARTBEAT, or None after timeout_s."""

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
-LABELS = {"setpoint": "setpoints", "command": "commands", "setup_signing": "SETUP_SIGNING"}
+LABELS = {
+    "setpoint": "setpoints",
+    "command": "commands",
+    "setup_signing": "SETUP_SIGNING",
+    "param": "parameter requests",
+}
 
 
 class Counters:
     """accepted: what -> count; rejected: what -> kind -> count; events: name -> count.
 
-    `what` is "setpoint", "command" or "setup_signing"; kinds say why, e.g. nan, range,
+    `what` is "setpoint", "command", "setup_signing" or "param"; kinds say why, e.g. nan, range,
     quaternion, other_target, unsupported, denied.
     """
 

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl.commands import Command, Reply
+from sitl.params import Parameters, parameter_table
 from sitl.report import Throttle
 from sitl.setpoints import SetpointError, actuator_setpoint, attitude_setpoint
 
@@ -26,6 +27,8 @@ logger = logging.getLogger("sitl")
 
 SYSTEM_ID, COMPONENT_ID = 1, 1  # the vehicle on every link (MAV_COMP_ID_AUTOPILOT1)
 REFUSAL_TEXTS_PER_S = 5  # refusals told as STATUSTEXT and logged per second; the rest counted
+PARAM_ANSWERS_PER_S = 20  # parameter requests answered per second (the rest counted): a flood
+# of requests must not turn into a bigger flood of PARAM_VALUE
 MAX_PEERS_LOGGED = 16  # distinct (link, system, component) HEARTBEAT senders logged
 _RESULT_KINDS = {
     mavlink2.MAV_RESULT_DENIED: "denied",
@@ -46,6 +49,10 @@ class Inbox:
         self.server = server
         self.counters = server.counters
         self.texts = Throttle(REFUSAL_TEXTS_PER_S, 1.0)
+        self.param_answers = Throttle(PARAM_ANSWERS_PER_S, 1.0)
+        self.parameters = Parameters(
+            parameter_table(server.sim.gains, server.config.failsafe_timeout_s)
+        )
         self._peers: set[tuple[str, int, int]] = set()
         self._handlers = {
             "HEARTBEAT": self._on_heartbeat,
@@ -57,6 +64,9 @@ class Inbox:
             "TIMESYNC": self._on_timesync,
             "PING": self._on_ping,
             "SETUP_SIGNING": self._on_setup_signing,
+            "PARAM_REQUEST_LIST": self._on_param_request,
+            "PARAM_REQUEST_READ": self._on_param_request,
+            "PARAM_SET": self._on_param_request,
         }
 
     def dispatch(self, link: str, msg) -> None:
@@ -192,6 +202,34 @@ class Inbox:
             echo_ms = sp.time_boot_ms
         self.counters.accept("setpoint")
         self.server.setpoint_applied(echo_ms)
+
+    # --- parameters (sitl.params) -----------------------------------------------------------
+
+    def _on_param_request(self, link: str, msg) -> None:
+        """PARAM_REQUEST_LIST: all; PARAM_REQUEST_READ: one (unknown: no answer, as PX4);
+        PARAM_SET: refused (read-only), answered with the value as it stands."""
+        if not _addressed_to_us(msg):
+            self.counters.reject("param", "other_target")
+            return
+        if not self.param_answers.allow(time.monotonic()):
+            self.counters.reject("param", "rate_limited")
+            return
+        kind, params = msg.get_type(), self.parameters
+        if kind == "PARAM_REQUEST_LIST":
+            answers = params.all_messages()
+        else:
+            name = params.lookup(msg.param_id, getattr(msg, "param_index", -1))
+            if name is None:
+                self.counters.reject("param", "unknown")
+                return
+            answers = [params.value_message(name)]
+            if kind == "PARAM_SET":
+                self.counters.reject("param", "read_only")
+                self._refused(link, "PARAM_SET", f"{name} is read-only in the SITL")
+        if kind != "PARAM_SET":
+            self.counters.accept("param")
+        for answer in answers:
+            self.server.links[link].send(answer)
 
     # --- signing -----------------------------------------------------------------------------
 

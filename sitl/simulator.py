@@ -57,7 +57,7 @@ class Simulator:
         self.profile = profile
         self.vehicle = vehicle
         self.mixer = Mixer.for_vehicle(vehicle)
-        gains = gains_for_vehicle(vehicle, self.mixer)
+        self.gains = gains = gains_for_vehicle(vehicle, self.mixer)
         self.inner = InnerLoops(vehicle, self.mixer, gains)
         self.position = PositionController(vehicle, self.mixer, gains)
         north, east, down = config.start_ned

@@ -17,8 +17,6 @@ import pytest
 from pymavlink import mavutil
 
 from mavquad.loopback import free_udp_port, stop
-from mavquad.vehicle import load_vehicle
-from sitl.autopilot import gains_for_vehicle
 
 PYTHON = sys.executable
 
@@ -103,12 +101,10 @@ def test_step_over_mavlink(tmp_path, profile, lockstep):
 
 
 def test_step_with_attitude_setpoints_through_the_px4_loops(tmp_path):
-    """--output attitude, told the px4 profile's attitude P gains: the P loop asks for the rates
-    the rates output would send, so the step flies as with rates (measured overshoot 1.3 %)."""
-    gains = ",".join(f"{p:.6g}" for p in gains_for_vehicle(load_vehicle()).attitude_p)
-    summary, metrics = fly(
-        tmp_path, "px4", "step", True, "--output", "attitude", "--attitude-p", gains
-    )
+    """--output attitude: the controller reads the px4 profile's attitude P gains (MC_*_P
+    parameters), so the P loop asks for the rates the rates output would send and the step
+    flies as with rates (measured overshoot 1.2 %; with PX4's default gains assumed, 7 %)."""
+    summary, metrics = fly(tmp_path, "px4", "step", True, "--output", "attitude")
     assert summary["output"] == "attitude"
     for axis, step in summary["step"].items():
         assert step["settle_s"] <= 1.3 and step["overshoot_pct"] <= 2.5, axis

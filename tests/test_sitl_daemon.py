@@ -12,12 +12,15 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sitl_harness import ROOT, Client, sitl_command, start
 
 from mavquad.loopback import free_udp_port
+from mavquad.vehicle import load_vehicle
+from sitl.autopilot import gains_for_vehicle
 
 ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 HOVER_THRUST = 13.533 / 27.086  # default vehicle: weight / (4 x rotor max thrust)
 PX4_POSCTL, PX4_OFFBOARD = 3 << 16, 6 << 16
 PX4_LOITER, PX4_LAND = 4 << 16 | 3 << 24, 4 << 16 | 6 << 24
 GENERIC_EXTERNAL, GENERIC_HOLD, GENERIC_LAND = 1, 2, 3
+GAINS = gains_for_vehicle(load_vehicle())
 
 
 @pytest.fixture(scope="module")
@@ -121,6 +124,34 @@ def test_request_message_autopilot_version(generic):
     ack = client.command(mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1)
     assert ack.result == mavlink2.MAV_RESULT_ACCEPTED
     client.wait("AUTOPILOT_VERSION", since=since, timeout=2)
+
+
+def test_parameters_are_listed_read_and_read_only(generic):
+    """As QGroundControl and MAVProxy fetch them: the list, one by name, one by index; an
+    unknown name gets no answer; PARAM_SET is refused and answered with the value as it is."""
+    _, client = generic
+    expected = dict(zip(("MC_ROLL_P", "MC_PITCH_P", "MC_YAW_P"), GAINS.attitude_p, strict=True))
+    since = client.mark()
+    client.mav.param_request_list_send(1, 1)
+    client.wait("PARAM_VALUE", lambda m: m.param_index == 3, since=since, timeout=3)
+    listed = {m.param_id: m for m in client.history[since:] if m.get_type() == "PARAM_VALUE"}
+    assert set(listed) == {"MC_ROLL_P", "MC_PITCH_P", "MC_YAW_P", "COM_OF_LOSS_T"}
+    assert all(m.param_count == 4 for m in listed.values())
+    for name, value in expected.items():
+        assert listed[name].param_value == pytest.approx(value, rel=1e-6)
+    since = client.mark()
+    client.mav.param_request_read_send(1, 1, b"MC_YAW_P", -1)
+    client.mav.param_request_read_send(1, 1, b"", 0)
+    client.wait("PARAM_VALUE", lambda m: m.param_id == "MC_YAW_P", since=since, timeout=3)
+    client.wait("PARAM_VALUE", lambda m: m.param_id == "MC_ROLL_P", since=since, timeout=3)
+    client.mav.param_request_read_send(1, 1, b"NO_SUCH_P", -1)
+    client.mav.param_set_send(1, 1, b"MC_ROLL_P", 99.0, mavlink2.MAV_PARAM_TYPE_REAL32)
+    kept = client.wait("PARAM_VALUE", since=since + 2, timeout=3)
+    assert kept.param_id == "MC_ROLL_P"
+    assert kept.param_value == pytest.approx(expected["MC_ROLL_P"], rel=1e-6)
+    client.wait("STATUSTEXT", lambda m: "read-only" in m.text, since=since, timeout=3)
+    answers = [m for m in client.history[since:] if m.get_type() == "PARAM_VALUE"]
+    assert not any(m.param_id == "NO_SUCH_P" for m in answers)
 
 
 def test_unknown_command_is_unsupported_and_others_are_ignored(generic):

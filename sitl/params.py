@@ -1,0 +1,53 @@
+"""The SITL's parameters, read-only, over MAVLink's parameter protocol.
+
+What QGroundControl and MAVProxy fetch when they connect (PARAM_REQUEST_LIST), and what
+`mavquad fly --output attitude` reads to fit its setpoints to the inner loops
+(PARAM_REQUEST_READ).  The names are PX4's, since the loops are PX4's in shape: MC_*_P are the
+attitude loop's P gains (1/s), COM_OF_LOSS_T the offboard failsafe timeout (s).  The values
+describe the simulation and cannot be changed over the link: PARAM_SET is refused, counted,
+and answered with the value as it stands, as the protocol asks.
+"""
+
+from __future__ import annotations
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sitl.autopilot import Gains
+
+
+def parameter_table(gains: Gains, failsafe_timeout_s: float) -> dict[str, float]:
+    """Name -> value, in the order they are listed."""
+    roll_p, pitch_p, yaw_p = gains.attitude_p
+    return {
+        "MC_ROLL_P": roll_p,
+        "MC_PITCH_P": pitch_p,
+        "MC_YAW_P": yaw_p,
+        "COM_OF_LOSS_T": failsafe_timeout_s,
+    }
+
+
+class Parameters:
+    """PARAM_VALUE answers for one parameter table."""
+
+    def __init__(self, table: dict[str, float]) -> None:
+        self.names = list(table)
+        self.table = table
+
+    def value_message(self, name: str):
+        """PARAM_VALUE of name (which must be in the table)."""
+        return mavlink2.MAVLink_param_value_message(
+            name.encode(),
+            float(self.table[name]),
+            mavlink2.MAV_PARAM_TYPE_REAL32,
+            len(self.names),
+            self.names.index(name),
+        )
+
+    def all_messages(self) -> list:
+        return [self.value_message(name) for name in self.names]
+
+    def lookup(self, param_id, param_index: int) -> str | None:
+        """The name a PARAM_REQUEST_READ asks for (index -1: by id), None if there is none."""
+        if param_index >= 0:
+            return self.names[param_index] if param_index < len(self.names) else None
+        return param_id if param_id in self.table else None  # pymavlink decodes it to str
