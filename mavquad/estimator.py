@@ -166,11 +166,16 @@ class DelayCompensator:
         self._next_tick = tick  # the tick the next command will be sent at
 
     def sent(self, tick: int, wrench_command) -> None:
-        """Note the command sent at tick; ticks skipped since held the command before."""
+        """Note the command sent at tick; ticks skipped since held the command before, and a
+        second one at the same tick replaces the first."""
+        command = np.asarray(wrench_command, dtype=float)
+        if tick < self._next_tick:
+            self._commands[-1] = command
+            return
         while self._next_tick < tick:
             self._commands.append(self._commands[-1])
             self._next_tick += 1
-        self._commands.append(np.asarray(wrench_command, dtype=float))
+        self._commands.append(command)
         self._next_tick = tick + 1
 
     def update(self, measurement, measured_tick: int, now_tick: int, uplink_ticks: int = 0):

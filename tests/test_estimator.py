@@ -70,3 +70,15 @@ def test_a_late_measurement_is_fused_at_its_own_tick():
     assert estimates[0][0] > 0.005  # the measurement moved it
     compensator.update(measured, 0, 5)
     assert compensator.dropped == 1
+
+
+def test_commands_are_kept_by_the_tick_they_were_sent_at():
+    compensator = DelayCompensator(CONFIG.build_estimator(VEHICLE, np.zeros(12)), 0, HOVER)
+    a, b, c = HOVER * 1.1, HOVER * 1.2, HOVER * 1.3
+    compensator.sent(0, a)
+    compensator.sent(0, b)  # again at tick 0: replaces a
+    compensator.sent(3, c)  # ticks 1 and 2 skipped: b held
+    held = [compensator._acting(tick, 0) for tick in range(5)]
+    for got, want in zip(held, (b, b, b, c, c), strict=True):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(compensator._acting(-1, 0), HOVER)  # before any: the initial
