@@ -85,6 +85,7 @@ class CommandHandler:
             mavlink2.MAV_CMD_GET_MESSAGE_INTERVAL: self._get_message_interval,
             mavlink2.MAV_CMD_REQUEST_MESSAGE: self._request_message,
             mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._capabilities,
+            mavlink2.MAV_CMD_GET_HOME_POSITION: self._home_position,
             mavlink2.MAV_CMD_COMPONENT_ARM_DISARM: self._arm_disarm,
             mavlink2.MAV_CMD_DO_SET_MODE: self._set_mode,
             mavlink2.MAV_CMD_NAV_LAND: self._land,
@@ -147,6 +148,10 @@ class CommandHandler:
 
     def _capabilities(self, cmd: Command, link: str) -> Reply:
         return Reply(ACCEPTED, then_send=[self.telemetry.autopilot_version()])
+
+    def _home_position(self, cmd: Command, link: str) -> Reply:
+        """GET_HOME_POSITION (deprecated for REQUEST_MESSAGE, still what MAVProxy polls)."""
+        return Reply(ACCEPTED, then_send=[self.telemetry.home_position()])
 
     # --- flight ------------------------------------------------------------------------------
 

@@ -124,6 +124,10 @@ def test_request_message_autopilot_version(generic):
     ack = client.command(mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1)
     assert ack.result == mavlink2.MAV_RESULT_ACCEPTED
     client.wait("AUTOPILOT_VERSION", since=since, timeout=2)
+    since = client.mark()
+    ack = client.command(mavlink2.MAV_CMD_GET_HOME_POSITION)  # as MAVProxy polls it
+    assert ack.result == mavlink2.MAV_RESULT_ACCEPTED
+    client.wait("HOME_POSITION", since=since, timeout=2)
 
 
 def test_parameters_are_listed_read_and_read_only(generic):
