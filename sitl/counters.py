@@ -7,14 +7,15 @@ LABELS = {
     "command": "commands",
     "setup_signing": "SETUP_SIGNING",
     "param": "parameter requests",
+    "mission": "mission list requests",
 }
 
 
 class Counters:
     """accepted: what -> count; rejected: what -> kind -> count; events: name -> count.
 
-    `what` is "setpoint", "command", "setup_signing" or "param"; kinds say why, e.g. nan, range,
-    quaternion, other_target, unsupported, denied.
+    `what` is "setpoint", "command", "setup_signing", "param" or "mission"; kinds say why,
+    e.g. nan, range, quaternion, other_target, unsupported, denied, rate_limited.
     """
 
     def __init__(self) -> None:

@@ -27,8 +27,8 @@ logger = logging.getLogger("sitl")
 
 SYSTEM_ID, COMPONENT_ID = 1, 1  # the vehicle on every link (MAV_COMP_ID_AUTOPILOT1)
 REFUSAL_TEXTS_PER_S = 5  # refusals told as STATUSTEXT and logged per second; the rest counted
-PARAM_ANSWERS_PER_S = 20  # parameter requests answered per second (the rest counted): a flood
-# of requests must not turn into a bigger flood of PARAM_VALUE
+PARAM_ANSWERS_PER_S = 20  # parameter and mission-list requests answered per second (the rest
+# counted): a flood of requests must not turn into a bigger flood of answers
 MAX_PEERS_LOGGED = 16  # distinct (link, system, component) HEARTBEAT senders logged
 _RESULT_KINDS = {
     mavlink2.MAV_RESULT_DENIED: "denied",
@@ -67,6 +67,7 @@ class Inbox:
             "PARAM_REQUEST_LIST": self._on_param_request,
             "PARAM_REQUEST_READ": self._on_param_request,
             "PARAM_SET": self._on_param_request,
+            "MISSION_REQUEST_LIST": self._on_mission_request_list,
         }
 
     def dispatch(self, link: str, msg) -> None:
@@ -230,6 +231,21 @@ class Inbox:
             self.counters.accept("param")
         for answer in answers:
             self.server.links[link].send(answer)
+
+    def _on_mission_request_list(self, link: str, msg) -> None:
+        """No missions are flown here (offboard only): every list (mission, fence, rally) is
+        empty, which QGroundControl and MAVSDK fetch on connect."""
+        if not _addressed_to_us(msg):
+            self.counters.reject("mission", "other_target")
+            return
+        if not self.param_answers.allow(time.monotonic()):
+            self.counters.reject("mission", "rate_limited")
+            return
+        self.counters.accept("mission")
+        answer = mavlink2.MAVLink_mission_count_message(
+            msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type
+        )
+        self.server.links[link].send(answer)
 
     # --- signing -----------------------------------------------------------------------------
 

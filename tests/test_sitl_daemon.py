@@ -158,6 +158,16 @@ def test_parameters_are_listed_read_and_read_only(generic):
     assert not any(m.param_id == "NO_SUCH_P" for m in answers)
 
 
+def test_mission_lists_are_empty(generic):
+    """What QGroundControl fetches on connect: no mission, fence or rally items (offboard)."""
+    _, client = generic
+    for mission_type in (0, 1, 2):
+        since = client.mark()
+        client.mav.mission_request_list_send(1, 1, mission_type)
+        count = client.wait("MISSION_COUNT", since=since, timeout=3)
+        assert (count.count, count.mission_type, count.target_system) == (0, mission_type, 255)
+
+
 def test_unknown_command_is_unsupported_and_others_are_ignored(generic):
     _, client = generic
     ack = client.command(mavlink2.MAV_CMD_DO_FLIGHTTERMINATION, 1)
