@@ -116,7 +116,11 @@ class ControlLoop:
         self.delay_s = 0.0  # round-trip delay to compensate (real time), set by the supervisor
         self._t0 = time.monotonic()  # real time: when tick 0 was due (phase-locked)
         self._boot0_ms = telemetry.sample.time_boot_ms  # lockstep: the vehicle's time at tick 0
-        self.estimator = self._new_estimator(telemetry.sample)
+        self.estimator = DelayCompensator(
+            *self._estimator_at(telemetry.sample),
+            self.hover,
+            math.ceil(STALE_S / self.period_s),  # staler than that is not flown on
+        )
         self._force = np.zeros(3)
         self._k = -1
         self._first_tick = 0  # of the flight, set by `start`
@@ -130,7 +134,7 @@ class ControlLoop:
 
     def start(self) -> None:
         """Start the plan's clock at the next tick, from a fresh estimate of the latest sample."""
-        self.estimator = self._new_estimator(self.telemetry.sample)
+        self.estimator.restart(*self._estimator_at(self.telemetry.sample))
         self.plan.start_tick = self._first_tick = self._k + 1
         self.stats.started_s = time.monotonic()
 
@@ -174,11 +178,9 @@ class ControlLoop:
         """The latest measured NED position."""
         return self.telemetry.sample.state[:3]
 
-    def _new_estimator(self, sample: Sample) -> DelayCompensator:
-        """An estimator started at sample, at the tick it was taken at."""
-        estimator = self.config.build_estimator(self.vehicle, sample.state)
-        horizon_cap = math.ceil(STALE_S / self.period_s)  # staler than that is not flown on
-        return DelayCompensator(estimator, self._taken_at(sample), self.hover, horizon_cap)
+    def _estimator_at(self, sample: Sample) -> tuple[object, int]:
+        """(an estimator started at sample, the tick it was taken at)."""
+        return self.config.build_estimator(self.vehicle, sample.state), self._taken_at(sample)
 
     def _taken_at(self, sample: Sample) -> int:
         """The tick sample was taken at (see the module docstring)."""
@@ -267,7 +269,7 @@ class ControlLoop:
         if self._stale_since is not None:
             gap_s = sample.arrival_s - self._stale_since
             warn(f"telemetry back after a {gap_s:.2f} s gap: estimator re-initialized")
-            self.estimator = self._new_estimator(sample)
+            self.estimator.restart(*self._estimator_at(sample))
             self._stale_since, self.recovered_s = None, sample.arrival_s
             fresh = False  # the estimator starts at it
         self._seq = sample.seq
@@ -296,7 +298,9 @@ class ControlLoop:
             self._stale_since = self.telemetry.sample.arrival_s  # the last sample seen
             self.stats.stale_episodes += self.flying
             warn(f"telemetry stale (> {STALE_S:g} s): sending hover thrust, level")
-        self.ref_state = self.plan.reference.window(self.plan.index(self._k), 1)[0][0]
+        self.ref_state = self.plan.reference.window(
+            self.plan.index(self._k + self.uplink_ticks), 1
+        )[0][0]
         self.output.send_safe(float(self.telemetry.sample.state[5]), time_us)
         self.sent += 1
         self.estimator.sent(self._k, self.hover)

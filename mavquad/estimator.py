@@ -154,16 +154,22 @@ class DelayCompensator:
     Ticks count control periods on one clock.  The command sent at tick k acts on the vehicle
     from k + uplink_ticks; a measurement is of the tick it was taken at, however late it came.
     One of a tick the estimator has passed (out of order, or superseded) is dropped and counted.
+    The estimator only ever runs up to its newest measurement; the prediction from there is
+    capped at max_ticks (beyond, the estimate is that much older than asked).
     """
 
     def __init__(self, estimator, tick: int, initial_wrench, max_ticks: int = 25):
-        self.estimator = estimator
-        self.tick = tick  # the tick the estimator's state is of
-        self.max_ticks = max_ticks  # prediction horizon cap: past it, the estimator predicts on
+        self.max_ticks = max_ticks
         self.dropped = 0  # measurements older than the estimator's state
-        self._x, self._force = estimator.estimate()
         self._commands = deque([np.asarray(initial_wrench, dtype=float)], maxlen=4 * max_ticks)
         self._next_tick = tick  # the tick the next command will be sent at
+        self.restart(estimator, tick)
+
+    def restart(self, estimator, tick: int) -> None:
+        """Go on from a new estimator whose state is of tick; the commands sent are kept."""
+        self.estimator = estimator
+        self.tick = tick  # the tick the estimator's state is of
+        self._x, self._force = estimator.estimate()
 
     def sent(self, tick: int, wrench_command) -> None:
         """Note the command sent at tick; ticks skipped since held the command before, and a
@@ -190,8 +196,7 @@ class DelayCompensator:
                 self.tick += 1
             else:
                 self.dropped += 1
-        target = now_tick + uplink_ticks
-        self._advance(target - self.max_ticks - self.tick, uplink_ticks)
+        target = min(now_tick + uplink_ticks, self.tick + self.max_ticks)
         x = self._x
         for tick in range(self.tick, target):
             x = self.estimator.predict(x, self._force, self._acting(tick, uplink_ticks))

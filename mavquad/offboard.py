@@ -173,18 +173,30 @@ def run_from_args(args) -> int:
     log_dir = Path(args.log or time.strftime("logs/fly-%Y%m%d-%H%M%S"))
     log_dir.mkdir(parents=True, exist_ok=True)
     flight_dir = log_dir
-    for restarts in range(args.max_restarts + 1):
-        if restarts:
-            flight_dir = log_dir / f"restart-{restarts}"
-            flight_dir.mkdir(exist_ok=True)
-            warn(f"the vehicle restarted: handshake again, then the mission anew in {flight_dir}")
-        flight = Flight(args, vehicle, config, pattern, flight_dir, signing_key)
-        code = asyncio.run(flight.run())
-        if flight.recorder is not None and flight.recorder.rows:
-            print(summarize(flight, flight_dir))
-        if not flight.vehicle_restarted:
-            break
+    try:
+        for restarts in range(args.max_restarts + 1):
+            if restarts:
+                flight_dir = log_dir / f"restart-{restarts}"
+                flight_dir.mkdir(exist_ok=True)
+                warn(
+                    f"the vehicle restarted: handshake again, then the mission anew in {flight_dir}"
+                )
+            # outside the flight's event loop (which handles signals itself) a signal just ends
+            signal.signal(signal.SIGTERM, _interrupt)
+            flight = Flight(args, vehicle, config, pattern, flight_dir, signing_key, restarts > 0)
+            code = asyncio.run(flight.run())
+            if flight.recorder is not None and flight.recorder.rows:
+                print(summarize(flight, flight_dir))
+            if not flight.vehicle_restarted or flight.signals:  # told to stop: not again
+                break
+    except KeyboardInterrupt:
+        warn("interrupted")
+        return 0
     return code
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 class Flight:
@@ -198,9 +210,11 @@ class Flight:
         pattern,
         log_dir: Path,
         signing_key: bytes | None = None,
+        after_restart: bool = False,
     ):
         self.args, self.vehicle, self.config, self.pattern = args, vehicle, config, pattern
         self.log_dir, self._signing_key = log_dir, signing_key
+        self.after_restart = after_restart  # the vehicle restarted: it must have booted anew
         self.telemetry = Telemetry(args.target_system)
         self.link: MavLink | None = None
         self.loop: ControlLoop | None = None
@@ -299,6 +313,11 @@ class Flight:
                 f"no heartbeat from a vehicle on {args.connect} within "
                 f"{args.heartbeat_timeout_s:g} s",
                 EXIT_USAGE,
+            )
+        if self.after_restart and self.telemetry.armed:
+            raise FlightError(
+                "the vehicle is armed: a restarted one boots disarmed, so this is not a restart;"
+                " not taking it over"
             )
         try:
             self.autopilot = autopilot_for(heartbeat.autopilot)
@@ -634,6 +653,7 @@ def _delay_summary(flight: Flight) -> dict:
         "one_way_ms": None if round_trip_s is None else round_trip_s * 1e3 / 2,
         "compensated_ms": loop.delay_s * 1e3,
         "compensated_ticks": loop.delay_ticks,
+        "samples_dropped": loop.estimator.dropped,  # older than one already fused
     }
 
 

@@ -4,9 +4,10 @@ A `Telemetry` is the link's on_message callback.  It keeps only the newest ATTIT
 LOCAL_POSITION_NED (so a burst never queues up behind the control loop) and pairs them into a
 12-state measurement of `mavquad.model`, read straight from MAVLink's frames (PROTOCOL.md).
 A sample is complete when both messages carry the same time_boot_ms (mavquad-sitl stamps
-them together) or when each has been renewed since the last sample within PAIR_TOLERANCE_MS of
-each other (PX4 stamps them apart); of two renewed further apart the older waits for a newer
-partner, so a lost message never pairs its partner with a state a period later.
+them together) or when each has been renewed since the last sample, closer in time than half
+the faster stream's period (at least PAIR_TOLERANCE_MS; PX4 stamps them apart); of two renewed
+further apart the older waits for a newer partner, so a lost message never pairs its partner
+with a state a period later.
 It also keeps the autopilot's HEARTBEAT and landed state, passes its STATUSTEXTs on, hands
 COMMAND_ACKs to waiters, and times TIMESYNC round trips (answers to `timesync_request`, ts1
 echoed: the lowest of the last ROUND_TRIPS_KEPT is the link's round-trip delay, since a busy
@@ -34,8 +35,10 @@ LANDED_HOLD_S = 0.5  # ... for this long counts as landed, when the vehicle does
 LANDED_STATE_FRESH_S = 1.0  # an EXTENDED_SYS_STATE older than this is not believed
 RESTART_BACKSTEP_MS = 1000  # time_boot_ms going back by more than this: the vehicle restarted
 ROUND_TRIPS_KEPT = 5  # TIMESYNC round trips the delay estimate is the lowest of
-PAIR_TOLERANCE_MS = 5  # ATTITUDE and LOCAL_POSITION_NED this close in time describe one state
-TRANSITS_KEPT = 500  # samples the vehicle-to-our-clock offset is the lowest of (5 s at 100 Hz)
+PAIR_TOLERANCE_MS = 5  # ATTITUDE and LOCAL_POSITION_NED this close describe one state, or
+# closer than half the faster stream's period if that is longer
+TRANSITS_KEPT = 100  # samples the vehicle-to-our-clock offset is the lowest of (1 s at 100 Hz)
+INTERVALS_KEPT = 10  # time_boot_ms steps per message kind its period is the lowest of
 
 
 @dataclass(frozen=True)
@@ -69,6 +72,9 @@ class Telemetry:
         self._still_since: float | None = None
         self._round_trips: deque[float] = deque(maxlen=ROUND_TRIPS_KEPT)
         self._transits_s: deque[float] = deque(maxlen=TRANSITS_KEPT)  # arrival - time_boot
+        self._intervals_ms = {
+            kind: deque(maxlen=INTERVALS_KEPT) for kind in ("ATTITUDE", "LOCAL_POSITION_NED")
+        }
         self.on_text = None  # called with the text of each STATUSTEXT from the autopilot
         self.parameters: dict[str, float] = {}  # PARAM_VALUE answers, by name
         self._new_parameter = asyncio.Event()
@@ -103,9 +109,11 @@ class Telemetry:
                 self.heartbeat, self.heartbeat_s = msg, self.clock()
                 self._new_heartbeat.set()
         elif kind == "ATTITUDE":
+            self._note_interval(kind, self._attitude, msg)
             self._attitude, self._fresh_attitude = msg, True
             self._pair()
         elif kind == "LOCAL_POSITION_NED":
+            self._note_interval(kind, self._position, msg)
             self._position, self._fresh_position = msg, True
             self._pair()
         elif kind == "EXTENDED_SYS_STATE":
@@ -125,6 +133,14 @@ class Telemetry:
             if ours and waiter is not None and not waiter.done():
                 waiter.set_result(msg)
 
+    def _note_interval(self, kind: str, last, msg) -> None:
+        if last is not None and msg.time_boot_ms > last.time_boot_ms:
+            self._intervals_ms[kind].append(msg.time_boot_ms - last.time_boot_ms)
+
+    def _pair_tolerance_ms(self) -> float:
+        periods = [min(steps) for steps in self._intervals_ms.values() if steps]
+        return max(PAIR_TOLERANCE_MS, 0.5 * min(periods)) if periods else PAIR_TOLERANCE_MS
+
     def _pair(self) -> None:
         att, pos = self._attitude, self._position
         if att is None or pos is None:
@@ -133,7 +149,7 @@ class Telemetry:
         if apart_ms != 0:
             if not (self._fresh_attitude and self._fresh_position):
                 return
-            if abs(apart_ms) > PAIR_TOLERANCE_MS:  # the older one's partner was lost
+            if abs(apart_ms) > self._pair_tolerance_ms():  # the older one's partner was lost
                 if apart_ms > 0:
                     self._fresh_position = False
                 else:
@@ -146,10 +162,13 @@ class Telemetry:
         )
         seq = self.sample.seq + 1 if self.sample else 1
         stamp = max(att.time_boot_ms, pos.time_boot_ms)
-        if self.sample is not None and stamp < self.sample.time_boot_ms - RESTART_BACKSTEP_MS:
-            self.restarts += 1
-            self._transits_s.clear()  # a new clock on the vehicle
-        self.sample = Sample(state, stamp, self.clock(), seq)
+        now = self.clock()
+        if self.sample is not None:
+            restarted = stamp < self.sample.time_boot_ms - RESTART_BACKSTEP_MS
+            self.restarts += restarted
+            if restarted or now - self.sample.arrival_s > STALE_S:
+                self._transits_s.clear()  # after a pause the vehicle's clock may have moved
+        self.sample = Sample(state, stamp, now, seq)
         self._transits_s.append(self.sample.arrival_s - stamp / 1e3)
         self._new_sample.set()
 

@@ -82,3 +82,14 @@ def test_commands_are_kept_by_the_tick_they_were_sent_at():
     for got, want in zip(held, (b, b, b, c, c), strict=True):
         np.testing.assert_array_equal(got, want)
     np.testing.assert_array_equal(compensator._acting(-1, 0), HOVER)  # before any: the initial
+
+
+def test_a_round_trip_longer_than_the_horizon_cap_still_fuses_every_measurement():
+    """Round trip 8 ticks, prediction capped at 5: measurements are still fused at their tick
+    (the estimator never runs past the newest one), only the prediction falls short."""
+    state = np.zeros(12)
+    compensator = DelayCompensator(CONFIG.build_estimator(VEHICLE, state), -5, HOVER, 5)
+    for k in range(30):
+        compensator.update(state, k - 4, k, uplink_ticks=4)
+        compensator.sent(k, HOVER)
+    assert compensator.dropped == 0 and compensator.tick == 25

@@ -263,6 +263,15 @@ def test_a_lost_message_does_not_pair_its_partner_with_a_later_state():
     assert telemetry.sample.state[2] == -3.0 and telemetry.sample.state[3] == pytest.approx(0.3)
 
 
+def test_streams_stamped_apart_pair_within_half_their_period():
+    """50 Hz, LOCAL_POSITION_NED 10 ms after ATTITUDE (as PX4 may stamp them): they pair."""
+    telemetry = Telemetry(1, Clock())
+    for ms in range(0, 200, 20):
+        telemetry.handle(attitude(ms))
+        telemetry.handle(position(ms + 10))
+    assert telemetry.sample.seq >= 8 and telemetry.sample.time_boot_ms >= 180
+
+
 def test_a_held_up_sample_is_placed_at_the_time_it_was_taken():
     clock = Clock()
     telemetry = Telemetry(1, clock)
