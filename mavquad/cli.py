@@ -10,8 +10,6 @@ import json
 import sys
 from pathlib import Path
 
-from mavquad.vehicle import VehicleError
-
 EXIT_USAGE = 2
 
 
@@ -94,7 +92,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (VehicleError, ValueError, OSError) as exc:
+    except (ValueError, OSError) as exc:  # VehicleError is a ValueError
         print(f"mavquad: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -13,8 +13,10 @@ from mavquad.telemetry import AUTOPILOT_COMPONENT, Telemetry
 FIRST_RETRY_S = 0.25  # the first resend; each later one waits twice as long
 
 
-def result_name(result: int) -> str:
-    """MAV_RESULT_ACCEPTED and friends, for messages."""
+def result_name(result: int | None) -> str:
+    """MAV_RESULT_ACCEPTED and friends, for messages ("no answer" for None)."""
+    if result is None:
+        return "no answer"
     entry = mavlink2.enums["MAV_RESULT"].get(result)
     return entry.name if entry else f"MAV_RESULT {result}"
 

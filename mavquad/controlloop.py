@@ -117,7 +117,8 @@ class ControlLoop:
         self._t0 = time.monotonic()  # real time: when tick 0 was due (phase-locked)
         self._boot0_ms = telemetry.sample.time_boot_ms  # lockstep: the vehicle's time at tick 0
         self.estimator = DelayCompensator(
-            *self._estimator_at(telemetry.sample),
+            config.build_estimator(vehicle, telemetry.sample.state),
+            self._taken_at(telemetry.sample),
             self.hover,
             math.ceil(STALE_S / self.period_s),  # staler than that is not flown on
         )
@@ -134,7 +135,7 @@ class ControlLoop:
 
     def start(self) -> None:
         """Start the plan's clock at the next tick, from a fresh estimate of the latest sample."""
-        self.estimator.restart(*self._estimator_at(self.telemetry.sample))
+        self._restart_estimator(self.telemetry.sample)
         self.plan.start_tick = self._first_tick = self._k + 1
         self.stats.started_s = time.monotonic()
 
@@ -178,14 +179,17 @@ class ControlLoop:
         """The latest measured NED position."""
         return self.telemetry.sample.state[:3]
 
-    def _estimator_at(self, sample: Sample) -> tuple[object, int]:
-        """(an estimator started at sample, the tick it was taken at)."""
-        return self.config.build_estimator(self.vehicle, sample.state), self._taken_at(sample)
+    def _restart_estimator(self, sample: Sample) -> None:
+        self.estimator.restart(sample.state, self._taken_at(sample))
+
+    def _boot_ticks(self, sample: Sample) -> float:
+        """Lockstep: periods of the vehicle's time since tick 0 (a whole number if in step)."""
+        return (sample.time_boot_ms - self._boot0_ms) / (self.period_s * 1e3)
 
     def _taken_at(self, sample: Sample) -> int:
         """The tick sample was taken at (see the module docstring)."""
         if self.lockstep:
-            return round((sample.time_boot_ms - self._boot0_ms) / (self.period_s * 1e3))
+            return round(self._boot_ticks(sample))
         taken_s = self.telemetry.fastest_arrival_s(sample) - self.delay_s / 2
         return round((taken_s - self._t0) / self.period_s)
 
@@ -240,21 +244,19 @@ class ControlLoop:
                 last = self.telemetry.sample
                 self._blind(last.time_boot_ms * 1000)
                 continue
-            ticks = (sample.time_boot_ms - self._boot0_ms) / period_ms
+            ticks = self._boot_ticks(sample)
             k = round(ticks)
             if abs(ticks - k) > 0.25 and not mismatch_warned:
                 mismatch_warned = True
                 warn(f"the vehicle's ticks are not {period_ms:g} ms apart: give it this --rate-hz")
             if k <= self._k:
                 continue  # a sample of a tick already answered
-            if self._k >= 0:
-                self._skipped(k - self._k - 1)
-            self._k = k
+            self._k = k  # ticks the vehicle skipped are no deadlines missed: it waits for us
             self._tick(now, now - sample.arrival_s, sample.time_boot_ms * 1000)
 
     def _skipped(self, ticks: int) -> None:
         """Ticks that were never run (the vehicle held the last setpoint): missed deadlines."""
-        if self.flying and not self.lockstep:
+        if self.flying:
             self.stats.missed_deadlines += ticks
 
     def _tick(self, now: float, late_s: float, time_us: int) -> None:
@@ -269,7 +271,7 @@ class ControlLoop:
         if self._stale_since is not None:
             gap_s = sample.arrival_s - self._stale_since
             warn(f"telemetry back after a {gap_s:.2f} s gap: estimator re-initialized")
-            self.estimator.restart(*self._estimator_at(sample))
+            self._restart_estimator(sample)
             self._stale_since, self.recovered_s = None, sample.arrival_s
             fresh = False  # the estimator starts at it
         self._seq = sample.seq
@@ -298,9 +300,7 @@ class ControlLoop:
             self._stale_since = self.telemetry.sample.arrival_s  # the last sample seen
             self.stats.stale_episodes += self.flying
             warn(f"telemetry stale (> {STALE_S:g} s): sending hover thrust, level")
-        self.ref_state = self.plan.reference.window(
-            self.plan.index(self._k + self.uplink_ticks), 1
-        )[0][0]
+        self.ref_state = self.plan.reference.state_at(self.plan.index(self._k + self.uplink_ticks))
         self.output.send_safe(float(self.telemetry.sample.state[5]), time_us)
         self.sent += 1
         self.estimator.sent(self._k, self.hover)
@@ -311,27 +311,28 @@ class ControlLoop:
         work_s = time.thread_time() - cpu_s
         stats = self.stats
         stats.ticks += 1
+        stats.safe_ticks += out is None
+        if self.recorder is None:
+            return
         if out is None:
-            stats.safe_ticks += 1
             shares, wrench, solve = self.hover_share, self.hover, (0.0, 0, 0)
         else:
             shares = out.rotor_thrusts_n / self.vehicle.motor_thrust_max_n
             wrench, solve = out.wrench, (out.solve_ms, out.fallback, out.saturated)
-        ref = self.plan.reference.window(self.plan.index(self._sample_k), 1)[0][0]
-        if self.recorder is not None:
-            self.recorder.append(
-                (
-                    self.flight_time_s,
-                    *sample.state,
-                    *ref[:3],
-                    ref[5],
-                    *shares,
-                    *wrench,
-                    *self._force,
-                    *solve,
-                    late_s * 1e3,
-                    work_s * 1e3,
-                    latency_s * 1e3,
-                    out is None,
-                )
+        ref = self.plan.reference.state_at(self.plan.index(self._sample_k))
+        self.recorder.append(
+            (
+                self.flight_time_s,
+                *sample.state,
+                *ref[:3],
+                ref[5],
+                *shares,
+                *wrench,
+                *self._force,
+                *solve,
+                late_s * 1e3,
+                work_s * 1e3,
+                latency_s * 1e3,
+                out is None,
             )
+        )

@@ -74,12 +74,17 @@ class _Propagator:
 class OpenLoopLag(_Propagator):
     """No estimation: the measurement is the state, d = 0; rotor-lag states run open loop."""
 
-    def __init__(self, vehicle: Vehicle, model: DiscreteModel, initial_wrench, initial_state=None):
+    def __init__(self, vehicle: Vehicle, model: DiscreteModel, initial_wrench, initial_state):
         super().__init__(vehicle, model)
+        self._initial_wrench = initial_wrench
         self.x = np.zeros(model.nx)
-        self.x[:NX] = 0.0 if initial_state is None else initial_state
-        self.x[NX:] = initial_wrench if model.motor_lag else []
         self.force_ned = np.zeros(3)
+        self.reset(initial_state)
+
+    def reset(self, state: np.ndarray) -> None:
+        """Start again at a measured state, the rotors at the initial wrench."""
+        self.x[:NX] = state
+        self.x[NX:] = self._initial_wrench if self.model.motor_lag else []
 
     def estimate(self):
         """(state, force) as they stand."""
@@ -123,11 +128,16 @@ class KalmanEstimator(_Propagator):
         process[nx:] = noise.force_walk_n_per_sqrt_s**2 * model.dt_s
         p = solve_discrete_are(f.T, self.c.T, np.diag(process), np.diag(sigmas**2))
         self.gain = p @ self.c.T @ np.linalg.inv(self.c @ p @ self.c.T + np.diag(sigmas**2))
+        self._initial_wrench = initial_wrench
         self.z = np.zeros(n)
-        if initial_state is not None:
-            self.z[:NX] = initial_state
-        if model.motor_lag:
-            self.z[NX:nx] = initial_wrench
+        self.reset(np.zeros(NX) if initial_state is None else initial_state)
+
+    def reset(self, state: np.ndarray) -> None:
+        """Start again at a measured state: the rotors at the initial wrench, no force."""
+        self.z[:] = 0.0
+        self.z[:NX] = state
+        if self.model.motor_lag:
+            self.z[NX : self.nx] = self._initial_wrench
 
     def estimate(self):
         """(x̂, d̂) as they stand."""
@@ -163,13 +173,15 @@ class DelayCompensator:
         self.dropped = 0  # measurements older than the estimator's state
         self._commands = deque([np.asarray(initial_wrench, dtype=float)], maxlen=4 * max_ticks)
         self._next_tick = tick  # the tick the next command will be sent at
-        self.restart(estimator, tick)
-
-    def restart(self, estimator, tick: int) -> None:
-        """Go on from a new estimator whose state is of tick; the commands sent are kept."""
         self.estimator = estimator
         self.tick = tick  # the tick the estimator's state is of
         self._x, self._force = estimator.estimate()
+
+    def restart(self, state: np.ndarray, tick: int) -> None:
+        """Start the estimator again at a state measured at tick; the commands sent are kept."""
+        self.estimator.reset(state)
+        self.tick = tick
+        self._x, self._force = self.estimator.estimate()
 
     def sent(self, tick: int, wrench_command) -> None:
         """Note the command sent at tick; ticks skipped since held the command before, and a

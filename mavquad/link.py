@@ -23,7 +23,8 @@ from types import SimpleNamespace
 from pymavlink.dialects.v20 import common as mavlink2
 from pymavlink.dialects.v20.common import MAVLink_message
 
-from mavquad.transports import LinkError, Transport, open_transport, parse_url
+from mavquad.signing import KEY_BYTES
+from mavquad.transports import LinkError, Transport, open_transport, os_error, parse_url
 
 __all__ = ["LinkError", "LinkStats", "MavLink"]
 
@@ -69,7 +70,7 @@ class LinkStats:
         return asdict(self)
 
 
-def _signing_now() -> int:
+def signing_now() -> int:
     """Current time in MAVLink signing units (10 us since 2015-01-01)."""
     return (time.time_ns() // 1000 - _SIGNING_EPOCH_US) // 10
 
@@ -147,7 +148,7 @@ class MavLink:
         endpoint = parse_url(url)
         if not 1 <= source_system <= 255 or not 0 <= source_component <= 255:
             raise LinkError("source_system must be 1..255 and source_component 0..255")
-        if signing_key is not None and len(signing_key) != 32:
+        if signing_key is not None and len(signing_key) != KEY_BYTES:
             raise LinkError("signing_key must be 32 bytes")
         if not 0 <= signing_link_id <= 255:
             raise LinkError("signing_link_id must be 0..255")
@@ -164,8 +165,7 @@ class MavLink:
                 link._tlog = open(tlog_path, "ab")  # noqa: SIM115 - closed in close()
             except OSError as exc:
                 await link.close()
-                reason = (exc.strerror or str(exc)).lower()
-                raise LinkError(f"cannot open tlog {tlog_path}: {reason}") from None
+                raise os_error("open tlog", str(tlog_path), exc) from None
         link._flusher = asyncio.create_task(link._housekeeping())
         return link
 
@@ -173,7 +173,7 @@ class MavLink:
         self, key: bytes, accept_unsigned: Callable[[int], bool] | None, link_id: int
     ) -> None:
         signing = self.mav.signing
-        signing.secret_key, signing.link_id, signing.timestamp = key, link_id, _signing_now()
+        signing.secret_key, signing.link_id, signing.timestamp = key, link_id, signing_now()
         signing.sign_outgoing = True
         signing.allow_unsigned_callback = lambda _mav, msg_id: bool(
             accept_unsigned is not None and accept_unsigned(msg_id)
@@ -189,11 +189,11 @@ class MavLink:
 
         initial_timestamp (signing units, 10 us since 2015) only ever moves our clock forward.
         """
-        if not self.signing or len(key) != 32:
+        if not self.signing or len(key) != KEY_BYTES:
             raise LinkError("change_signing_key needs a signing link and a 32-byte key")
         signing = self.mav.signing
         signing.secret_key = bytes(key)
-        signing.timestamp = max(signing.timestamp, initial_timestamp, _signing_now())
+        signing.timestamp = max(signing.timestamp, initial_timestamp, signing_now())
 
     def send(self, msg: MAVLink_message) -> None:
         """Pack msg with our ids (signed if enabled) and send it; transport errors are counted."""
@@ -255,11 +255,8 @@ class MavLink:
         try:
             msg = self.mav.decode(frame)
         except mavlink2.MAVError as exc:
-            if exc.message != "Invalid signature":  # raised before the CRC passed: not a frame
-                if exc.message.startswith("invalid MAVLink CRC"):
-                    stats.rx_bad_crc += 1
-                else:
-                    stats.rx_other_errors += 1
+            if exc.message != "Invalid signature":  # the CRC passed above: something else
+                stats.rx_other_errors += 1
                 return False
             if frame[0] == _V1:
                 stats.rx_mavlink1 += 1
@@ -349,7 +346,7 @@ class MavLink:
                 except OSError as exc:
                     self._drop_tlog(exc)
             if signing.secret_key is not None:  # pymavlink only adds 1 per packet sent
-                signing.timestamp = max(signing.timestamp, _signing_now())
+                signing.timestamp = max(signing.timestamp, signing_now())
 
     async def close(self) -> None:
         """Stop the flusher, close the transport, flush and close the tlog."""

@@ -122,17 +122,20 @@ def _tick_count(log: Log, name: str) -> int | None:
     return int(np.count_nonzero(np.asarray(log[name]))) if name in log else None
 
 
+def percentile_stats(values, percentiles=(50, 99)) -> dict:
+    """{"p50": …, "p99": …, "max": …} of the finite values (None for each if there are none)."""
+    values = np.asarray(values, dtype=float)
+    values = values[np.isfinite(values)]
+    keys = [f"p{q:g}" for q in percentiles]
+    if values.size == 0:
+        return dict.fromkeys([*keys, "max"])
+    stats = {key: float(np.percentile(values, q)) for key, q in zip(keys, percentiles, strict=True)}
+    return {**stats, "max": float(np.max(values))}
+
+
 def _solve_stats(log: Log) -> dict:
     """Median, 99th percentile and max controller compute time (ms), ignoring NaN ticks."""
-    ms = np.asarray(log.get("solve_ms", []), dtype=float)
-    ms = ms[np.isfinite(ms)]
-    if ms.size == 0:
-        return {"p50": None, "p99": None, "max": None}
-    return {
-        "p50": float(np.percentile(ms, 50)),
-        "p99": float(np.percentile(ms, 99)),
-        "max": float(np.max(ms)),
-    }
+    return percentile_stats(log.get("solve_ms", []))
 
 
 def _control_energy(log: Log) -> float | None:

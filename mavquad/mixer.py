@@ -78,10 +78,10 @@ class Mixer:
         dropped before the result is clipped, as PX4's and ArduPilot's mixers prioritize.
         """
         thrusts = self.inverse @ wrench
-        if self._fits(thrusts):
-            return np.clip(thrusts, self.thrust_min_n, self.thrust_max_n), False
-        without_yaw = self.inverse @ np.array([wrench[0], wrench[1], wrench[2], 0.0])
-        return np.clip(without_yaw, self.thrust_min_n, self.thrust_max_n), True
+        saturated = not self._fits(thrusts)
+        if saturated:
+            thrusts = self.inverse @ np.array([wrench[0], wrench[1], wrench[2], 0.0])
+        return np.clip(thrusts, self.thrust_min_n, self.thrust_max_n), saturated
 
     def _fits(self, thrusts: np.ndarray) -> bool:
         """Within limits up to 0.1 % of full thrust: a QP solved to tolerance counts as inside."""

@@ -53,7 +53,7 @@ from mavquad.config import CONTROLLERS, ControllerConfig
 from mavquad.controlloop import FLIGHT_COLUMNS, ControlLoop, warn
 from mavquad.flightlog import read_csv
 from mavquad.link import MavLink
-from mavquad.metrics import flight_metrics
+from mavquad.metrics import flight_metrics, percentile_stats
 from mavquad.outputs import OUTPUTS, Autopilot, autopilot_for, make_output
 from mavquad.recorder import CsvRecorder
 from mavquad.report import report
@@ -79,6 +79,7 @@ LANDED_TIMEOUT_S = 5.0  # after the landing reference ends, disarm even without 
 EXTENDED_SYS_STATE_HZ = 5.0
 SUPERVISOR_PERIOD_S = 0.05
 TIMESYNC_PERIOD_S = 1.0
+LOOP_PERCENTILES = (50, 99, 99.9)  # of tick lateness, work and latency in summary.json
 FORCE_DISARM = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in the air
 
 
@@ -342,7 +343,7 @@ class Flight:
             )
             if result != mavlink2.MAV_RESULT_ACCEPTED:
                 name = mavlink2.mavlink_map[message_id].msgname
-                warn(f"the vehicle did not accept streaming {name}: {self._result(result)}")
+                warn(f"the vehicle did not accept streaming {name}: {result_name(result)}")
         first = await self._before_take_off(self.telemetry.wait_sample(args.heartbeat_timeout_s))
         if first is None:
             raise FlightError(
@@ -533,15 +534,11 @@ class Flight:
             if result == mavlink2.MAV_RESULT_ACCEPTED:
                 return
             if time.monotonic() >= deadline:
-                raise FlightError(f"disarm refused: {self._result(result)}: the vehicle is armed")
+                raise FlightError(f"disarm refused: {result_name(result)}: the vehicle is armed")
             await self._supervise()
 
     async def _command(self, command: int, params, timeout_s: float) -> int | None:
         return await command_long(self.link, self.telemetry, command, params, timeout_s)
-
-    @staticmethod
-    def _result(result: int | None) -> str:
-        return "no answer" if result is None else result_name(result)
 
     async def _supervise(self) -> None:
         """Wait one supervisor period; raise what the control loop died of, if it did."""
@@ -568,13 +565,12 @@ class Flight:
 def summarize(flight: Flight, log_dir: Path) -> str:
     """Write metrics.json and summary.json of a flown flight; return a few lines about it."""
     loop, args = flight.loop, flight.args
-    metrics = report(log_dir)["flight"]
     log = read_csv(log_dir / "flight.csv")
+    metrics = report(log_dir, {"flight": log})["flight"]
     stats = loop.stats
     wall_s = (stats.ended_s or time.monotonic()) - stats.started_s
     flown_s = float(log["t"][-1]) + loop.period_s
     scheduled = round(flown_s / loop.period_s)  # ticks due, run or skipped
-    latency = log["latency_ms"][np.isfinite(log["latency_ms"])]
     summary = {
         "trajectory": args.trajectory,
         "controller": args.controller,
@@ -587,9 +583,9 @@ def summarize(flight: Flight, log_dir: Path) -> str:
         "flown_s": flown_s,
         "wall_s": wall_s,
         "real_time_factor": flown_s / wall_s if wall_s > 0 else None,
-        "tick_late_ms": _percentiles(log["tick_late_ms"]),
-        "work_ms": _percentiles(log["work_ms"]),
-        "latency_ms": _percentiles(latency),
+        "tick_late_ms": percentile_stats(log["tick_late_ms"], LOOP_PERCENTILES),
+        "work_ms": percentile_stats(log["work_ms"], LOOP_PERCENTILES),
+        "latency_ms": percentile_stats(log["latency_ms"], LOOP_PERCENTILES),  # NaN: no sample
         "solve_ms": metrics["solve_ms"],
         "link": flight.link.stats.as_dict(),
         "signed": flight.link.signing,
@@ -677,18 +673,6 @@ def _pattern_metrics(log, mission) -> dict:
     metrics = flight_metrics(_part(log, span_s))
     keys = ("rmse_m", "rmse_axis_m", "max_error_m", "max_tilt_deg")
     return {"span_s": list(span_s), **{key: metrics[key] for key in keys}}
-
-
-def _percentiles(values) -> dict:
-    values = np.asarray(values, dtype=float)
-    if values.size == 0:
-        return {"p50": None, "p99": None, "p99.9": None, "max": None}
-    return {
-        "p50": float(np.percentile(values, 50)),
-        "p99": float(np.percentile(values, 99)),
-        "p99.9": float(np.percentile(values, 99.9)),
-        "max": float(values.max()),
-    }
 
 
 def _fmt(value, unit: str) -> str:

@@ -191,7 +191,7 @@ class RatesOutput(AttitudeTargetOutput):
         return out.predicted_state[9:12] + self.lead * out.wrench[1:]
 
 
-class AttitudeOutput(AttitudeTargetOutput):
+class AttitudeOutput(RatesOutput):
     """SET_ATTITUDE_TARGET: the attitude whose error the autopilot's P loop turns into the
     rates the rates output would send, as a quaternion, and collective thrust."""
 
@@ -199,13 +199,12 @@ class AttitudeOutput(AttitudeTargetOutput):
 
     def __init__(self, link: MavLink, vehicle: Vehicle, target: int, attitude_p=None):
         super().__init__(link, vehicle, target)
-        self.rates = RatesOutput(link, vehicle, target)
         self.attitude_p = np.asarray(attitude_p or tuple(PX4_ATTITUDE_P.values()), dtype=float)
 
     def send(self, out: ControlOutput, time_us: int) -> None:
         thrust = float(self.mixer.normalize(out.wrench)[3])
         predicted = quaternion_from_euler(*out.predicted_state[3:6])
-        ahead = quaternion_from_rotation_vector(self.rates.wanted(out) / self.attitude_p)
+        ahead = quaternion_from_rotation_vector(self.wanted(out) / self.attitude_p)
         q = quaternion_multiply(predicted, ahead)  # turned by ω / P in body axes
         self._send(time_us, _IGNORE_RATES, q, (0.0, 0.0, 0.0), thrust)
 

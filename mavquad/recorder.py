@@ -17,7 +17,6 @@ class CsvRecorder:
 
     def __init__(self, path: str | Path, columns: tuple[str, ...], clock=time.monotonic):
         self.path = Path(path)
-        self.columns = columns
         self.clock = clock
         self.rows = 0
         self._pending: list[tuple] = []

@@ -38,6 +38,10 @@ class Reference:
     thrust_vector_n: np.ndarray
     dt_s: float
 
+    def state_at(self, k: int) -> np.ndarray:
+        """The reference state (12,) at tick k, the last past the end (no force applied)."""
+        return self.state[min(k, len(self.t_s) - 1)]
+
     def window(self, k: int, length: int, force_ned=None):
         """(state (L, 12), wrench (L, 4), wrench rate (L, 4)) for ticks k … k+L-1 under a
         constant external force, holding the last sample past the end."""

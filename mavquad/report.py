@@ -20,9 +20,11 @@ def _logs(log_dir: Path) -> dict:
     return logs
 
 
-def report(log_dir: Path) -> dict:
-    """Metrics of each flight CSV in log_dir; also written to log_dir/metrics.json."""
-    metrics = {name: flight_metrics(log) for name, log in _logs(log_dir).items()}
+def report(log_dir: Path, logs: dict | None = None) -> dict:
+    """Metrics of each flight CSV in log_dir (or of logs already read from them, by file stem);
+    also written to log_dir/metrics.json."""
+    logs = _logs(log_dir) if logs is None else logs
+    metrics = {name: flight_metrics(log) for name, log in logs.items()}
     (log_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
 

@@ -37,6 +37,12 @@ class TrajectorySample:
     yaw_rate: np.ndarray
 
 
+def chain_rule(f1, f2, f3, w1, w2, w3):
+    """First three time derivatives of f(φ(t)) from f's (f1..f3) and φ's (w1..w3), Faà di
+    Bruno: (f1 w1, f2 w1² + f1 w2, f3 w1³ + 3 f2 w1 w2 + f1 w3)."""
+    return f1 * w1, f2 * w1**2 + f1 * w2, f3 * w1**3 + 3 * f2 * w1 * w2 + f1 * w3
+
+
 def _still(t: np.ndarray, pos: np.ndarray, yaw: float = 0.0) -> TrajectorySample:
     k = len(t)
     zeros = np.zeros((k, 3))
@@ -223,12 +229,9 @@ class FigureEight:
         s2, c2 = np.sin(2 * phase), np.cos(2 * phase)
         k = len(t)
 
-        # x = a sin φ ; y = (a/2) sin 2φ ; derivatives by the chain rule (Faà di Bruno)
-        def chain(f1, f2, f3):
-            return f1 * w1, f2 * w1**2 + f1 * w2, f3 * w1**3 + 3 * f2 * w1 * w2 + f1 * w3
-
-        xv, xa, xj = chain(a * c1, -a * s1, -a * c1)
-        yv, ya, yj = chain(a * c2, -2 * a * s2, -4 * a * c2)
+        # x = a sin φ ; y = (a/2) sin 2φ
+        xv, xa, xj = chain_rule(a * c1, -a * s1, -a * c1, w1, w2, w3)
+        yv, ya, yj = chain_rule(a * c2, -2 * a * s2, -4 * a * c2, w1, w2, w3)
         zeros = np.zeros(k)
         return TrajectorySample(
             self.center_ned + np.column_stack([a * s1, 0.5 * a * s2, zeros]),
@@ -329,15 +332,8 @@ class Segment:
             return self.trajectory.sample(t)
         sigma, d1, d2, d3 = eased_time(t, self.duration_s, self.ease_s)
         s = self.trajectory.sample(sigma)
-        w1, w2, w3 = d1[:, None], d2[:, None], d3[:, None]
-        return TrajectorySample(
-            s.pos,
-            s.vel * w1,
-            s.acc * w1**2 + s.vel * w2,
-            s.jerk * w1**3 + 3 * s.acc * w1 * w2 + s.vel * w3,
-            s.yaw,
-            s.yaw_rate * d1,
-        )
+        vel, acc, jerk = chain_rule(s.vel, s.acc, s.jerk, d1[:, None], d2[:, None], d3[:, None])
+        return TrajectorySample(s.pos, vel, acc, jerk, s.yaw, s.yaw_rate * d1)
 
 
 class Sequence:

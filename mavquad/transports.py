@@ -71,7 +71,7 @@ def parse_url(url: str) -> Endpoint:
     return Endpoint(kind, host, int(port))
 
 
-def _os_error(action: str, where: str, exc: OSError) -> LinkError:
+def os_error(action: str, where: str, exc: OSError) -> LinkError:
     """LinkError for an OSError, from errno (asyncio rewords some bind errors)."""
     reason = os.strerror(exc.errno) if exc.errno and exc.errno > 0 else exc.strerror or str(exc)
     return LinkError(f"cannot {action} {where}: {reason.lower()}")
@@ -82,7 +82,7 @@ async def _resolve(host: str, port: int, family: int, kind: int) -> tuple:
     try:
         infos = await asyncio.get_running_loop().getaddrinfo(host, port, family=family, type=kind)
     except OSError as exc:
-        raise _os_error("resolve", host, exc) from None
+        raise os_error("resolve", host, exc) from None
     return infos[0][4]
 
 
@@ -95,7 +95,7 @@ def _check_reachable(family: int, target: tuple, where: str) -> None:
         try:
             probe.connect(target)
         except OSError as exc:
-            raise _os_error("reach", where, exc) from None
+            raise os_error("reach", where, exc) from None
 
 
 class Transport:
@@ -226,7 +226,7 @@ class StreamTransport(Transport):
         try:
             fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
         except OSError as exc:
-            raise _os_error("open", path, exc) from None
+            raise os_error("open", path, exc) from None
         try:
             tty.setraw(fd)
             attrs = termios.tcgetattr(fd)
@@ -283,7 +283,7 @@ async def open_transport(
         try:
             udp.udp, _ = await loop.create_datagram_endpoint(lambda: udp, local_addr=local)
         except OSError as exc:
-            raise _os_error("bind", f"{local[0]}:{local[1]}", exc) from None
+            raise os_error("bind", f"{local[0]}:{local[1]}", exc) from None
         udp.local_address = udp.udp.get_extra_info("sockname")
         return udp
     streams = StreamTransport(feed, stats)
@@ -291,7 +291,7 @@ async def open_transport(
         try:
             streams.server = await loop.create_server(lambda: _Stream(streams), ep.host, ep.port)
         except OSError as exc:
-            raise _os_error("bind", f"{ep.host}:{ep.port}", exc) from None
+            raise os_error("bind", f"{ep.host}:{ep.port}", exc) from None
         streams.local_address = streams.server.sockets[0].getsockname()
     elif ep.kind == "tcp":
         await _resolve(ep.host, ep.port, 0, socket.SOCK_STREAM)  # a bad name fails now, not later

@@ -124,6 +124,7 @@ class RateController:
         self.gains = gains
         self.integral = [0.0, 0.0, 0.0]
         self._previous_sp: Vec3 | None = None
+        self._integral_limit = tuple(a / gains.rate_i for a in gains.rate_i_limit_radps2)
 
     def reset(self) -> None:
         self.integral = [0.0, 0.0, 0.0]
@@ -140,8 +141,7 @@ class RateController:
         for i in range(3):
             error = rate_sp[i] - rates[i]
             if not saturated:
-                limit = g.rate_i_limit_radps2[i] / g.rate_i
-                self.integral[i] = _clip(self.integral[i] + error * dt_s, limit)
+                self.integral[i] = _clip(self.integral[i] + error * dt_s, self._integral_limit[i])
             feed_forward = (rate_sp[i] - previous[i]) / dt_s
             accel.append(g.rate_p * error + g.rate_i * self.integral[i] + feed_forward)
         return (

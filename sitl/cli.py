@@ -13,7 +13,7 @@ import signal
 import sys
 
 from mavquad.signing import load_key
-from mavquad.vehicle import VehicleError, load_vehicle
+from mavquad.vehicle import load_vehicle
 from sitl.config import TABLE_FLAG_HELP, TABLE_FLAGS, build_config, option_fields, read_toml
 from sitl.server import SitlServer
 
@@ -79,7 +79,7 @@ def main(argv=None) -> int:
         key = load_key(config.signing_key) if config.signing_key else None
         server = SitlServer(config, load_vehicle(config.vehicle), signing_key=key)
         return asyncio.run(_serve(server))
-    except (VehicleError, ValueError, OSError) as exc:
+    except (ValueError, OSError) as exc:  # VehicleError is a ValueError
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

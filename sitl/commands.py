@@ -92,9 +92,6 @@ class CommandHandler:
             mavlink2.MAV_CMD_NAV_TAKEOFF: self._takeoff,
         }
 
-    def supports(self, command: int) -> bool:
-        return command in self._handlers
-
     def handle(self, cmd: Command, link: str) -> Reply:
         handler = self._handlers.get(cmd.command)
         if handler is None:

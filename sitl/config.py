@@ -15,7 +15,9 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-PROFILES = ("generic", "px4")
+from sitl import profiles
+
+PROFILES = tuple(profiles.PROFILES)  # the profile names
 LOG_LEVELS = ("debug", "info", "warning", "error")
 
 # flags that write into the [wind] / [noise] tables: flag name -> path inside the config

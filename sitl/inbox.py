@@ -49,7 +49,7 @@ class Inbox:
         self.server = server
         self.counters = server.counters
         self.texts = Throttle(REFUSAL_TEXTS_PER_S, 1.0)
-        self.param_answers = Throttle(PARAM_ANSWERS_PER_S, 1.0)
+        self.request_answers = Throttle(PARAM_ANSWERS_PER_S, 1.0)
         self.parameters = Parameters(
             parameter_table(server.sim.gains, server.config.failsafe_timeout_s)
         )
@@ -204,16 +204,22 @@ class Inbox:
         self.counters.accept("setpoint")
         self.server.setpoint_applied(echo_ms)
 
-    # --- parameters (sitl.params) -----------------------------------------------------------
+    # --- parameters (sitl.params) and missions ----------------------------------------------
+
+    def _answerable(self, what: str, msg) -> bool:
+        """A request for us, within PARAM_ANSWERS_PER_S; what is not is counted as refused."""
+        if not _addressed_to_us(msg):
+            self.counters.reject(what, "other_target")
+            return False
+        if not self.request_answers.allow(time.monotonic()):
+            self.counters.reject(what, "rate_limited")
+            return False
+        return True
 
     def _on_param_request(self, link: str, msg) -> None:
         """PARAM_REQUEST_LIST: all; PARAM_REQUEST_READ: one (unknown: no answer, as PX4);
         PARAM_SET: refused (read-only), answered with the value as it stands."""
-        if not _addressed_to_us(msg):
-            self.counters.reject("param", "other_target")
-            return
-        if not self.param_answers.allow(time.monotonic()):
-            self.counters.reject("param", "rate_limited")
+        if not self._answerable("param", msg):
             return
         kind, params = msg.get_type(), self.parameters
         if kind == "PARAM_REQUEST_LIST":
@@ -235,11 +241,7 @@ class Inbox:
     def _on_mission_request_list(self, link: str, msg) -> None:
         """No missions are flown here (offboard only): every list (mission, fence, rally) is
         empty, which QGroundControl and MAVSDK fetch on connect."""
-        if not _addressed_to_us(msg):
-            self.counters.reject("mission", "other_target")
-            return
-        if not self.param_answers.allow(time.monotonic()):
-            self.counters.reject("mission", "rate_limited")
+        if not self._answerable("mission", msg):
             return
         self.counters.accept("mission")
         answer = mavlink2.MAVLink_mission_count_message(

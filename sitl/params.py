@@ -12,18 +12,14 @@ from __future__ import annotations
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavquad.outputs import PX4_ATTITUDE_P
 from sitl.autopilot import Gains
 
 
 def parameter_table(gains: Gains, failsafe_timeout_s: float) -> dict[str, float]:
     """Name -> value, in the order they are listed."""
-    roll_p, pitch_p, yaw_p = gains.attitude_p
-    return {
-        "MC_ROLL_P": roll_p,
-        "MC_PITCH_P": pitch_p,
-        "MC_YAW_P": yaw_p,
-        "COM_OF_LOSS_T": failsafe_timeout_s,
-    }
+    attitude_p = dict(zip(PX4_ATTITUDE_P, gains.attitude_p, strict=True))  # roll, pitch, yaw
+    return {**attitude_p, "COM_OF_LOSS_T": failsafe_timeout_s}
 
 
 class Parameters:

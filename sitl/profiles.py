@@ -7,7 +7,6 @@ and back from MAV_CMD_DO_SET_MODE, as docs/PROTOCOL.md fixes them.
 from __future__ import annotations
 
 import enum
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -66,8 +65,6 @@ class Profile:
 
     def mode_from_command(self, param2: float, param3: float) -> Mode | None:
         """The Mode a DO_SET_MODE (param1 with CUSTOM_MODE_ENABLED) asks for, None if unknown."""
-        if not (math.isfinite(param2) and math.isfinite(param3)):
-            return None
         wanted = self.requested_custom_mode(param2, param3)
         for mode, value in self.custom_modes.items():
             if value == wanted:

@@ -16,9 +16,16 @@ from pathlib import Path
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavquad.link import signing_now
 from mavquad.loopback import free_udp_port
+from mavquad.mixer import Mixer
+from mavquad.model import hover_wrench
+from mavquad.vehicle import load_vehicle
 
 ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_VEHICLE = load_vehicle()
+# the normalized collective thrust that holds the default vehicle (the one normalization)
+HOVER_THRUST = float(Mixer.for_vehicle(DEFAULT_VEHICLE).normalize(hover_wrench(DEFAULT_VEHICLE))[3])
 START_TIMEOUT_S = 15.0  # first HEARTBEAT; imports alone take ~0.5 s on an idle machine
 
 
@@ -112,11 +119,6 @@ class Client:
 
     def close(self) -> None:
         self.conn.close()
-
-
-def signing_now() -> int:
-    """MAVLink signing time now: 10 us units since 2015-01-01."""
-    return (time.time_ns() // 1000 - 1420070400 * 1_000_000) // 10
 
 
 class Sender:

@@ -3,8 +3,8 @@
 
 tools/flood.py sends 10 000 datagrams a second for 30 s: random bytes, truncated, oversized and
 bad-CRC frames, MAVLink 1, unknown ids, commands for other systems, NaN and out-of-range
-setpoints, wrongly signed frames (its docstring).  Measured (tools/chaos.py): clean 0.36 mm,
-flooded 0.36 mm.
+setpoints, wrongly signed frames (its docstring).  tools/chaos.py measures the same at
+11 000 a second (README, "Hostile links and faults").
 """
 
 from __future__ import annotations

@@ -47,7 +47,7 @@ def packet(
     mav = mavlink2.MAVLink(None, sysid, 1)
     if key is not None:
         mav.signing.secret_key, mav.signing.sign_outgoing = key, True
-        mav.signing.timestamp = ts or link_module._signing_now()
+        mav.signing.timestamp = ts or link_module.signing_now()
     return heartbeat(mav, custom_mode).pack(mav)
 
 
@@ -295,7 +295,7 @@ def test_signing_accepts_same_key_rejects_the_rest():
             await until(lambda: s.rx_bad_signature == 2)
 
             # A forged packet with a far-future timestamp must not lock out the genuine stream.
-            future = link_module._signing_now() + 10**9
+            future = link_module.signing_now() + 10**9
             sock.sendto(
                 packet(sysid=7, custom_mode=6, key=bytes(32), ts=future), server.local_address
             )
@@ -328,7 +328,7 @@ def test_accept_unsigned_callback_and_signing_clock(monkeypatch):
             assert not (await next_heartbeat(link, 8)).get_signed()
 
         link.mav.signing.timestamp = 0  # pymavlink alone would only count packets from here
-        await until(lambda: link.mav.signing.timestamp >= link_module._signing_now() - 10**5)
+        await until(lambda: link.mav.signing.timestamp >= link_module.signing_now() - 10**5)
         await link.close()
 
     run(main())

@@ -9,13 +9,8 @@ import time
 
 import pytest
 
+from mavquad.loopback import free_udp_port
 from sitl.relay import Impairment, Relay
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _sockets():
@@ -103,7 +98,7 @@ def test_relay_process_prints_its_counters_on_sigterm():
     controller = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     controller.bind(("127.0.0.1", 0))
     controller.settimeout(5.0)
-    listen = _free_port()
+    listen = free_udp_port()
     proc = subprocess.Popen(
         [
             sys.executable,

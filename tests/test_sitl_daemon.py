@@ -9,14 +9,13 @@ import time
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
-from sitl_harness import ROOT, Client, sitl_command, start
+from sitl_harness import HOVER_THRUST, ROOT, Client, sitl_command, start
 
 from mavquad.loopback import free_udp_port
 from mavquad.vehicle import load_vehicle
 from sitl.autopilot import gains_for_vehicle
 
 ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
-HOVER_THRUST = 13.533 / 27.086  # default vehicle: weight / (4 x rotor max thrust)
 PX4_POSCTL, PX4_OFFBOARD = 3 << 16, 6 << 16
 PX4_LOITER, PX4_LAND = 4 << 16 | 3 << 24, 4 << 16 | 6 << 24
 GENERIC_EXTERNAL, GENERIC_HOLD, GENERIC_LAND = 1, 2, 3

@@ -22,7 +22,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
-from sitl_harness import ROOT, Client, Sender, Sitl, sitl_command, start, wait_stats
+from sitl_harness import HOVER_THRUST, ROOT, Client, Sender, Sitl, sitl_command, start, wait_stats
 
 from mavquad.loopback import free_udp_port
 from mavquad.vehicle import load_vehicle
@@ -34,7 +34,6 @@ ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 ARM, SET_MODE = mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, mavlink2.MAV_CMD_DO_SET_MODE
 ACCEPTED, DENIED = mavlink2.MAV_RESULT_ACCEPTED, mavlink2.MAV_RESULT_DENIED
 CRITICAL = mavlink2.MAV_STATE_CRITICAL
-HOVER_THRUST = 13.533 / 27.086
 GENERIC_EXTERNAL, GENERIC_HOLD = 1, 2
 PX4_OFFBOARD, PX4_LOITER = 6 << 16, 4 << 16 | 3 << 24
 FAILSAFE_TIMEOUT_S = 1.0  # the default --failsafe-timeout-s

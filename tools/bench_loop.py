@@ -1,5 +1,4 @@
 """Benchmark `mavquad fly` against a real `mavquad-sitl` over UDP on 127.0.0.1; prints JSON.
-from mavquad.loopback import free_udp_port
 
     python tools/bench_loop.py --json            # full run (about 3 minutes)
     python tools/bench_loop.py --json --quick    # a fast check (about 40 s)

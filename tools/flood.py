@@ -25,12 +25,13 @@ import time
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavquad.link import signing_now
+
 MIN_RATE, MAX_RATE = 1, 200_000  # datagrams per second
 MAX_SECONDS = 600.0
 POOL_SIZE = 4096  # distinct datagrams generated per run, then sent round-robin
 BURST_S = 0.001  # pacing granularity
 _NAN, _INF = math.nan, math.inf
-_SIGNING_EPOCH_S = 1420070400  # 2015-01-01, origin of MAVLink signing timestamps
 
 
 def _codec(rng: random.Random, key: bytes | None = None) -> mavlink2.MAVLink:
@@ -38,7 +39,7 @@ def _codec(rng: random.Random, key: bytes | None = None) -> mavlink2.MAVLink:
     mav = mavlink2.MAVLink(None, rng.randint(2, 254), rng.randint(0, 255))
     if key is not None:
         mav.signing.secret_key, mav.signing.sign_outgoing = key, True
-        mav.signing.timestamp = int((time.time() - _SIGNING_EPOCH_S) * 1e5)
+        mav.signing.timestamp = signing_now()
     return mav
 
 

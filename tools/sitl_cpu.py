@@ -22,7 +22,12 @@ import time
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-HOVER_THRUST = 0.4996  # default vehicle: weight / (4 x rotor max thrust)
+from mavquad.mixer import Mixer
+from mavquad.model import hover_wrench
+from mavquad.vehicle import load_vehicle
+
+_VEHICLE = load_vehicle()
+HOVER_THRUST = float(Mixer.for_vehicle(_VEHICLE).normalize(hover_wrench(_VEHICLE))[3])
 TIMESYNC_PERIOD_S = 0.1
 FLOOD = os.path.join(os.path.dirname(os.path.abspath(__file__)), "flood.py")
 
