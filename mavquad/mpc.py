@@ -208,5 +208,10 @@ class MPCController:
             fallback=fallback,
             solve_ms=solve_ms,
             predicted_state=predicted,
-            info={"iterations": result.info.iter, "status": result.info.status},
+            # planned_wrench: before the mixer clipped it (what the QP or the fallback asked)
+            info={
+                "iterations": result.info.iter,
+                "status": result.info.status,
+                "planned_wrench": u,
+            },
         )

@@ -79,8 +79,9 @@ def test_mpc_commands_respect_rotor_limits(offset, target, yaw):
     assert np.all(thrusts >= mixer.thrust_min_n - 1e-6)
     assert np.all(thrusts <= mixer.thrust_max_n + 1e-6)
     if not out.fallback:
-        # the QP itself planned within limits: the mixer had nothing to clip (OSQP tolerance)
-        planned = mixer.rotor_thrusts(out.wrench)
+        # the QP itself planned within limits, to OSQP's tolerance (out.wrench is rebuilt from
+        # the clipped thrusts, so the check is on the wrench the QP asked for)
+        planned = mixer.rotor_thrusts(out.info["planned_wrench"])
         assert np.all(planned >= mixer.thrust_min_n - 0.05)
         assert np.all(planned <= mixer.thrust_max_n + 0.05)
 

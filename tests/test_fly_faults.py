@@ -169,7 +169,8 @@ def test_helix_through_loss_and_delay_with_compensation(tmp_path):
     assert rmse <= max(2 * clean, 0.003)
     assert delay["source"] == "timesync"
     assert 35 <= delay["round_trip_ms"] <= 80  # 2 x 20 ms plus the hosts' own
-    assert delay["compensated_ticks"] == round(delay["compensated_ms"] / 10)
+    # what the loop compensates is the measured round trip (as of the last second's update)
+    assert delay["compensated_ms"] == pytest.approx(delay["round_trip_ms"], abs=5.0)
 
 
 @pytest.mark.parametrize("profile", ["generic", "px4"])

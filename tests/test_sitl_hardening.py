@@ -247,7 +247,7 @@ def test_each_kind_of_bad_input_is_refused_counted_and_reported(shared):
         good[:20],  # truncated
         b"\x00" * 5000 + frame(mav.set_actuator_control_target_encode(0, 0, 9, 1, [0.0] * 8)),
         bytes(bad_crc),
-        frame(mav.heartbeat_encode(2, 12, 0, 0, 4)).replace(b"\xfd", b"\xfd", 1),
+        frame(mav.heartbeat_encode(2, 12, 0, 0, 4))[1:],  # its start marker lost
         _mavlink1(mav.command_long_encode(1, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0)),
         bytes([0xFD, 4, 0, 0, 0, 66, 1]) + (9999).to_bytes(3, "little") + b"\x01" * 6,
         good,  # valid, for system 7
