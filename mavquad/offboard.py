@@ -72,7 +72,8 @@ from mavquad.vehicle import load_vehicle
 EXIT_REFUSED, EXIT_USAGE = 1, 2
 PRESTREAM_S = 1.0  # setpoints stream this long before mode switch and arming (PX4: > 2 Hz, ~1 s)
 MODE_TIMEOUT_S = 5.0
-ARM_TIMEOUT_S = 3.5  # as MAVSDK: three tries, 0.5 s apart (here 0.25 s doubling)
+ARM_TIMEOUT_S = 3.5  # 8 tries (0.25 s, then every 0.5 s): on a link losing 20 % each way
+# one try in three goes unanswered, and all eight about once in 3000
 STREAM_ACK_TIMEOUT_S = 1.0  # SET_MESSAGE_INTERVAL is only a request: no ACK is not an error
 PARAM_TIMEOUT_S = 1.0  # for the parameters asked for; those untold take their defaults
 LANDED_TIMEOUT_S = 5.0  # after the landing reference ends, disarm even without touchdown
@@ -412,6 +413,9 @@ class Flight:
 
     async def _arm(self) -> None:
         result = await self._command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1,), ARM_TIMEOUT_S)
+        if result is None and self.telemetry.armed:
+            warn("no answer to arming, but the HEARTBEAT shows the vehicle armed")
+            return
         if result is None:
             raise FlightError(f"no answer to arming within {ARM_TIMEOUT_S:g} s")
         if result != mavlink2.MAV_RESULT_ACCEPTED:
@@ -532,6 +536,9 @@ class Flight:
                 mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, params, ARM_TIMEOUT_S
             )
             if result == mavlink2.MAV_RESULT_ACCEPTED:
+                return
+            if result is None and not self.telemetry.armed:
+                warn("no answer to disarming, but the HEARTBEAT shows the vehicle disarmed")
                 return
             if time.monotonic() >= deadline:
                 raise FlightError(f"disarm refused: {result_name(result)}: the vehicle is armed")

@@ -1,9 +1,11 @@
-"""mavquad.link over real sockets on 127.0.0.1, a pty pair, and tlogs read back by pymavlink."""
+"""mavquad.link over real sockets on 127.0.0.1, a pty pair, and tlogs read back by pymavlink;
+commands resent over it."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import os
 import socket
 import struct
@@ -16,8 +18,11 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavquad import link as link_module
+from mavquad.commands import MAX_RETRY_S, command_long
 from mavquad.link import LinkError, MavLink
 from mavquad.loopback import free_udp_port
+from mavquad.offboard import ARM_TIMEOUT_S
+from mavquad.telemetry import Telemetry
 
 KEY = bytes.fromhex("8f3c1ad95be2470c66a1d0e4b9f27c3185d40e6fa2b7c91e03d5f8a6b4c27e19")
 HEARTBEAT = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
@@ -407,3 +412,40 @@ def test_port_in_use_is_a_link_error(scheme):
             await first.close()
 
     run(main())
+
+
+# --- commands --------------------------------------------------------------------------------
+
+
+def test_a_command_is_resent_every_half_second_until_answered():
+    """A vehicle that hears only the sixth ARM still answers within the arming timeout: the
+    resends count confirmation up and come at most MAX_RETRY_S apart."""
+    arm = mavlink2.MAV_CMD_COMPONENT_ARM_DISARM
+
+    async def main():
+        vehicle = await MavLink.open("udpin:127.0.0.1:0", 1, 1)
+        controller = await MavLink.open(f"udpout:127.0.0.1:{vehicle.local_address[1]}", 255, 191)
+        telemetry = Telemetry(1)
+        controller.on_message(telemetry.handle)
+        heard: list[tuple[int, float]] = []  # (confirmation, when)
+
+        async def answer_the_sixth():
+            while True:
+                msg = await vehicle.recv(1.0)
+                if msg is not None and msg.get_type() == "COMMAND_LONG":
+                    heard.append((msg.confirmation, time.monotonic()))
+                    if len(heard) == 6:
+                        vehicle.send(vehicle.mav.command_ack_encode(arm, 0, 0, 0, 255, 191))
+
+        answering = asyncio.create_task(answer_the_sixth())
+        result = await command_long(controller, telemetry, arm, (1,), ARM_TIMEOUT_S)
+        answering.cancel()
+        for link in (vehicle, controller):
+            await link.close()
+        return result, heard
+
+    result, heard = run(main())
+    assert result == mavlink2.MAV_RESULT_ACCEPTED
+    assert [confirmation for confirmation, _ in heard] == list(range(6))
+    gaps = [b - a for (_, a), (_, b) in itertools.pairwise(heard)]
+    assert max(gaps) < 1.5 * MAX_RETRY_S  # a loaded host may be late, never a doubling late
