@@ -52,6 +52,7 @@ from mavquad.commands import command_long, result_name
 from mavquad.config import CONTROLLERS, ControllerConfig
 from mavquad.controlloop import FLIGHT_COLUMNS, ControlLoop, warn
 from mavquad.flightlog import read_csv
+from mavquad.heap import freeze_heap
 from mavquad.link import MavLink
 from mavquad.metrics import flight_metrics, percentile_stats
 from mavquad.outputs import OUTPUTS, Autopilot, autopilot_for, make_output
@@ -375,6 +376,7 @@ class Flight:
             args.lockstep,
             self.recorder,
         )
+        freeze_heap()
         self._loop_task = asyncio.create_task(self.loop.run())
         self._tasks.append(self._loop_task)
 

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavquad.heap import freeze_heap
 from mavquad.link import LinkError, MavLink
 from mavquad.transports import parse_url
 from mavquad.vehicle import Vehicle
@@ -165,6 +166,7 @@ class SitlServer:
             "serving %s profile, vehicle %s, %s", self.profile.name, self.sim.vehicle.name, mode
         )
         physics = self._lockstep_loop() if self.config.lockstep else self._realtime_loop()
+        freeze_heap()
         tasks = [asyncio.create_task(physics), asyncio.create_task(self._wall_loop())]
         tasks.append(asyncio.create_task(stop.wait()))
         try:
