@@ -3,12 +3,12 @@
 The order of operations is `mavquad.simulate.fly`'s; what differs is where time comes from.
 Real time: tick k is due at t0 + k / rate on time.monotonic(), so the loop never drifts; t0
 follows the telemetry's phase (a first-order phase lock, by a fraction of a millisecond a tick)
-so that ticks fall just after samples arrive, and a setpoint answers a sample a fifth of a
-period old rather than anything up to one.  A tick
-that wakes a whole period late skips the ticks it missed (the estimator predicts through them)
-and counts them as missed deadlines; so does a tick whose setpoint leaves after the next tick
-was due.  Lockstep (PROTOCOL.md): one tick per telemetry sample, at the vehicle's time, which
-the setpoint echoes.
+so that samples arrive when ticks are due.  A tick runs the moment its sample arrives (so a
+setpoint answers a sample one solve old, not up to a period), or a little after it was due if
+none came.  A tick that runs a whole period late skips the ticks it missed (the estimator
+predicts through them) and counts them as missed deadlines; so does a tick whose setpoint
+leaves after the next tick was due.  Lockstep (PROTOCOL.md): one tick per telemetry sample, at
+the vehicle's time, which the setpoint echoes.
 
 Until `start` the loop holds the plan's first sample (at rest where the vehicle is) and logs
 nothing; `start` re-initializes the estimator at the latest measurement and starts the plan's
@@ -49,13 +49,15 @@ from mavquad.reference import Reference, flat_reference
 from mavquad.telemetry import STALE_S, Sample, Telemetry
 from mavquad.vehicle import Vehicle
 
-# appended to LOG_COLUMNS: how late the tick started (lockstep: after its sample arrived); the
+# appended to LOG_COLUMNS: how late the tick started (real time: against its phase-locked time,
+# negative when its sample came early; lockstep: after its sample arrived); the
 # CPU time it took to send its setpoint (not wall time, so the host's stalls do not count);
 # time from the telemetry sample's arrival to that setpoint (NaN on ticks without a new
 # sample); 1 on ticks that sent the safe command
 LOG_EXTRA = ("tick_late_ms", "work_ms", "latency_ms", "safe")
 FLIGHT_COLUMNS = LOG_COLUMNS + LOG_EXTRA
-TELEMETRY_PHASE = 0.2  # real time: ticks are due this share of a period after a sample arrives
+OPEN_EARLY = 0.5  # real time: a tick takes samples from this share of a period before it is due
+WAIT_LATE = 0.3  # and waits for one until this share after; then it runs on the last
 PHASE_GAIN = 0.05  # share of the phase error corrected per tick (a ~20-tick time constant)
 
 
@@ -210,16 +212,25 @@ class ControlLoop:
             await self._run_realtime()
 
     async def _run_realtime(self) -> None:
+        """Tick k answers the first sample to come in its window, due - OPEN_EARLY to due +
+        WAIT_LATE periods, the moment it comes; without one it runs at the window's end.  due
+        follows the samples' arrival (a phase lock), so a setpoint leaves one solve after the
+        sample it answers."""
         period = self.period_s
         k = max(0, math.ceil((time.monotonic() - self._t0) / period))
         while not self._stopped:
             due = self._t0 + k * period
-            delay = due - time.monotonic()
-            await asyncio.sleep(max(0.0, delay))  # always yield: telemetry is parsed meanwhile
+            opens_s = due - OPEN_EARLY * period
+            await asyncio.sleep(max(0.0, opens_s - time.monotonic()))
+            # one that came before the window is the last tick's, answered or just missed: this
+            # tick waits for its own, or a missed sample would hold every later tick a period
+            if self.telemetry.sample.arrival_s < opens_s:
+                left_s = due + WAIT_LATE * period - time.monotonic()
+                await self.telemetry.wait_sample(max(0.0, left_s))
             if self._stopped:
                 return
             now = time.monotonic()
-            behind = int((now - self._t0) / period) - k
+            behind = int((now - self._t0) / period - WAIT_LATE) - k
             if behind > 0:
                 self._skipped(behind)
                 k += behind
@@ -229,10 +240,10 @@ class ControlLoop:
             if self.flying and time.monotonic() > due + period:
                 self.stats.missed_deadlines += 1
             k += 1
-            age_s = now - self.telemetry.sample.arrival_s
-            if age_s < STALE_S:  # follow the telemetry's phase (modulo one period)
-                error_s = (age_s - TELEMETRY_PHASE * period + period / 2) % period - period / 2
-                self._t0 -= PHASE_GAIN * error_s
+            arrival_s = self.telemetry.sample.arrival_s
+            if now - arrival_s < STALE_S:  # follow the telemetry's phase (modulo one period)
+                error_s = (arrival_s - due + period / 2) % period - period / 2
+                self._t0 += PHASE_GAIN * error_s
 
     async def _run_lockstep(self) -> None:
         period_ms = self.period_s * 1e3
