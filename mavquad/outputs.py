@@ -115,6 +115,11 @@ def autopilot_for(autopilot_type: int) -> Autopilot:
     return AUTOPILOTS[autopilot_type]
 
 
+def hover_controls(vehicle: Vehicle) -> np.ndarray:
+    """The normalized controls (roll, pitch, yaw torque, thrust) that hold vehicle in hover."""
+    return Mixer.for_vehicle(vehicle).normalize(hover_wrench(vehicle))
+
+
 class Output:
     """Common part: the link, the vehicle's mixer and the addressee of every setpoint."""
 
@@ -123,7 +128,7 @@ class Output:
     def __init__(self, link: MavLink, vehicle: Vehicle, target: int):
         self.link, self.target = link, target
         self.mixer = Mixer.for_vehicle(vehicle)
-        self.hover_controls = self.mixer.normalize(hover_wrench(vehicle))
+        self.hover_controls = hover_controls(vehicle)
 
     def send(self, out: ControlOutput, time_us: int) -> None:
         """The setpoint for one controller command, stamped time_us (lockstep echoes it)."""

@@ -137,9 +137,15 @@ class Inbox:
 
     # --- commands ----------------------------------------------------------------------------
 
+    def _for_us(self, what: str, msg) -> bool:
+        """msg is addressed to this vehicle; one that is not is counted as refused."""
+        if _addressed_to_us(msg):
+            return True
+        self.counters.reject(what, "other_target")
+        return False
+
     def _on_command(self, link: str, msg) -> None:
-        if not _addressed_to_us(msg):
-            self.counters.reject("command", "other_target")
+        if not self._for_us("command", msg):
             return
         cmd = Command.from_message(msg)
         reply = self._run(link, cmd)
@@ -180,8 +186,7 @@ class Inbox:
     # --- setpoints ---------------------------------------------------------------------------
 
     def _on_setpoint(self, link: str, msg) -> None:
-        if not _addressed_to_us(msg):
-            self.counters.reject("setpoint", "other_target")
+        if not self._for_us("setpoint", msg):
             return
         kind = msg.get_type()
         if kind != self.server.profile.setpoint_message:
@@ -208,8 +213,7 @@ class Inbox:
 
     def _answerable(self, what: str, msg) -> bool:
         """A request for us, within PARAM_ANSWERS_PER_S; what is not is counted as refused."""
-        if not _addressed_to_us(msg):
-            self.counters.reject(what, "other_target")
+        if not self._for_us(what, msg):
             return False
         if not self.request_answers.allow(time.monotonic()):
             self.counters.reject(what, "rate_limited")
@@ -223,17 +227,17 @@ class Inbox:
             return
         kind, params = msg.get_type(), self.parameters
         if kind == "PARAM_REQUEST_LIST":
-            answers = params.all_messages()
+            answers = list(params.messages.values())
         else:
             name = params.lookup(msg.param_id, getattr(msg, "param_index", -1))
             if name is None:
                 self.counters.reject("param", "unknown")
                 return
-            answers = [params.value_message(name)]
-            if kind == "PARAM_SET":
-                self.counters.reject("param", "read_only")
-                self._refused(link, "PARAM_SET", f"{name} is read-only in the SITL")
-        if kind != "PARAM_SET":
+            answers = [params.messages[name]]
+        if kind == "PARAM_SET":
+            self.counters.reject("param", "read_only")
+            self._refused(link, "PARAM_SET", f"{name} is read-only in the SITL")
+        else:
             self.counters.accept("param")
         for answer in answers:
             self.server.links[link].send(answer)
@@ -253,8 +257,7 @@ class Inbox:
 
     def _on_setup_signing(self, link: str, msg) -> None:
         """A new key: only signed with the current one, and only with --allow-setup-signing."""
-        if not _addressed_to_us(msg):
-            self.counters.reject("setup_signing", "other_target")
+        if not self._for_us("setup_signing", msg):
             return
         server, key = self.server, bytes(msg.secret_key)
         if not server.signing:

@@ -23,27 +23,20 @@ def parameter_table(gains: Gains, failsafe_timeout_s: float) -> dict[str, float]
 
 
 class Parameters:
-    """PARAM_VALUE answers for one parameter table."""
+    """The PARAM_VALUE answer of each parameter of one table (built once: values are fixed)."""
 
     def __init__(self, table: dict[str, float]) -> None:
-        self.names = list(table)
-        self.table = table
-
-    def value_message(self, name: str):
-        """PARAM_VALUE of name (which must be in the table)."""
-        return mavlink2.MAVLink_param_value_message(
-            name.encode(),
-            float(self.table[name]),
-            mavlink2.MAV_PARAM_TYPE_REAL32,
-            len(self.names),
-            self.names.index(name),
-        )
-
-    def all_messages(self) -> list:
-        return [self.value_message(name) for name in self.names]
+        real32, count = mavlink2.MAV_PARAM_TYPE_REAL32, len(table)
+        self.messages = {
+            name: mavlink2.MAVLink_param_value_message(
+                name.encode(), float(value), real32, count, index
+            )
+            for index, (name, value) in enumerate(table.items())
+        }
+        self._names = list(table)
 
     def lookup(self, param_id, param_index: int) -> str | None:
         """The name a PARAM_REQUEST_READ asks for (index -1: by id), None if there is none."""
         if param_index >= 0:
-            return self.names[param_index] if param_index < len(self.names) else None
-        return param_id if param_id in self.table else None  # pymavlink decodes it to str
+            return self._names[param_index] if param_index < len(self._names) else None
+        return param_id if param_id in self.messages else None  # pymavlink decodes it to str

@@ -18,14 +18,13 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mavquad.link import signing_now
 from mavquad.loopback import free_udp_port
-from mavquad.mixer import Mixer
-from mavquad.model import hover_wrench
+from mavquad.outputs import hover_controls
 from mavquad.vehicle import load_vehicle
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_VEHICLE = load_vehicle()
 # the normalized collective thrust that holds the default vehicle (the one normalization)
-HOVER_THRUST = float(Mixer.for_vehicle(DEFAULT_VEHICLE).normalize(hover_wrench(DEFAULT_VEHICLE))[3])
+HOVER_THRUST = float(hover_controls(DEFAULT_VEHICLE)[3])
 START_TIMEOUT_S = 15.0  # first HEARTBEAT; imports alone take ~0.5 s on an idle machine
 
 

@@ -11,7 +11,6 @@ import asyncio
 import json
 import logging
 import math
-import os
 import signal
 import socket
 import subprocess
@@ -24,7 +23,7 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 from sitl_harness import HOVER_THRUST, ROOT, Client, Sender, Sitl, sitl_command, start, wait_stats
 
-from mavquad.loopback import free_udp_port
+from mavquad.loopback import cpu_s, free_udp_port
 from mavquad.vehicle import load_vehicle
 from sitl.config import SitlConfig
 from sitl.physics import Plant
@@ -463,12 +462,6 @@ def test_a_restarted_sitl_starts_from_zero_and_goes_quiet_meanwhile(tmp_path):
 # --- under a flood -------------------------------------------------------------------------------
 
 
-def _cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as stat:
-        fields = stat.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def test_a_flood_of_junk_leaves_telemetry_and_commands_working(tmp_path):
     stats_path = tmp_path / "stats.json"
     sitl, client = start(tmp_path, "--stats-file", str(stats_path), "--log-level", "warning")
@@ -481,7 +474,7 @@ def test_a_flood_of_junk_leaves_telemetry_and_commands_working(tmp_path):
             stdout=subprocess.PIPE,
             text=True,
         )
-        cpu0, wall0 = _cpu_s(sitl.proc.pid), time.monotonic()
+        cpu0, wall0 = cpu_s(sitl.proc.pid), time.monotonic()
         requests = []
 
         def probe() -> None:
@@ -489,7 +482,7 @@ def test_a_flood_of_junk_leaves_telemetry_and_commands_working(tmp_path):
             client.mav.timesync_send(0, requests[-1])
 
         messages = client.collect(duration_s, every=probe, every_s=0.1)
-        cpu_share = (_cpu_s(sitl.proc.pid) - cpu0) / (time.monotonic() - wall0)
+        cpu_share = (cpu_s(sitl.proc.pid) - cpu0) / (time.monotonic() - wall0)
         while flood.poll() is None:  # keep receiving until the flood is over
             client.pump(0.05)
         flooded = json.loads(flood.communicate(timeout=30)[0])

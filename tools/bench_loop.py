@@ -27,28 +27,17 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from mavquad.config import ControllerConfig
+from mavquad.loopback import cpu_s, free_udp_port
+from mavquad.trajectories import mission, pattern_segments
+from mavquad.vehicle import load_vehicle
 
-from mavquad.config import ControllerConfig  # noqa: E402
-from mavquad.loopback import free_udp_port  # noqa: E402
-from mavquad.trajectories import mission, pattern_segments  # noqa: E402
-from mavquad.vehicle import load_vehicle  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 TRAJECTORY = "figure8"
 DEADLINE_SHARE = 0.999
-CLOCK_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 STALL_MS = 2.0  # a busy loop that does not run for this long was kept off the CPU
 POLL_S = 0.2
-
-
-def cpu_s(pid: int) -> float | None:
-    """User + system CPU time of a live process (s), None once it is gone."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return None
-    return (int(fields[11]) + int(fields[12])) * CLOCK_TICK_S
 
 
 def pattern_seconds(flight_s: float) -> float:

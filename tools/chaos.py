@@ -28,9 +28,10 @@ from pathlib import Path
 from pymavlink import mavutil
 
 from mavquad.loopback import free_udp_port, stop
+from sitl.profiles import GENERIC, Mode
 
 PYTHON = sys.executable
-HOLD, LAND = 2, 3  # generic profile custom modes (docs/PROTOCOL.md)
+HOLD, LAND, EXTERNAL = (GENERIC.custom_mode(m) for m in (Mode.HOLD, Mode.LAND, Mode.EXTERNAL))
 
 
 class Flight:
@@ -199,7 +200,7 @@ def _last_tlog_record_s(path: Path) -> float | None:
 
 def scenario_kill9(folder: Path) -> dict:
     flight = Flight(folder, fly_args=("--trajectory", "hover", "--duration", "60"))
-    flying = flight.heartbeats(lambda h: bool(h) and h[-1][1:] == (1, True), 30.0)
+    flying = flight.heartbeats(lambda h: bool(h) and h[-1][1:] == (EXTERNAL, True), 30.0)
     time.sleep(3.0)  # fly a while: the logs have something to lose
     killed_unix = time.time()
     flight.processes["fly"].send_signal(signal.SIGKILL)

@@ -16,7 +16,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+from mavquad.config import CONTROLLERS
 from mavquad.loopback import free_udp_port, stop
+from sitl.profiles import PROFILES
 
 BIN = Path(sys.executable).parent
 
@@ -24,8 +26,8 @@ BIN = Path(sys.executable).parent
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="out/demo", help="log folder (default: out/demo)")
-    parser.add_argument("--profile", choices=("generic", "px4"), default="generic")
-    parser.add_argument("--controller", choices=("mpc", "lqr"), default="mpc")
+    parser.add_argument("--profile", choices=tuple(PROFILES), default="generic")
+    parser.add_argument("--controller", choices=CONTROLLERS, default="mpc")
     parser.add_argument(
         "--lockstep", action="store_true", help="deterministic, faster than real time"
     )

@@ -23,6 +23,7 @@ import tempfile
 from pathlib import Path
 
 from mavquad.loopback import free_udp_port, stop
+from sitl.profiles import PROFILES
 
 COMMANDS = "param fetch"  # MAVProxy saves what it received to mav.parm in its folder
 
@@ -78,7 +79,7 @@ def run(profile: str, seconds: float) -> dict:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--profile", choices=("generic", "px4"), default="generic")
+    parser.add_argument("--profile", choices=tuple(PROFILES), default="generic")
     parser.add_argument("--seconds", type=float, default=20.0, help="how long MAVProxy runs")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()

@@ -22,20 +22,14 @@ import time
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mavquad.mixer import Mixer
-from mavquad.model import hover_wrench
+from mavquad.loopback import cpu_s, stop
+from mavquad.metrics import percentile_stats
+from mavquad.outputs import hover_controls
 from mavquad.vehicle import load_vehicle
 
-_VEHICLE = load_vehicle()
-HOVER_THRUST = float(Mixer.for_vehicle(_VEHICLE).normalize(hover_wrench(_VEHICLE))[3])
+HOVER_THRUST = float(hover_controls(load_vehicle())[3])
 TIMESYNC_PERIOD_S = 0.1
 FLOOD = os.path.join(os.path.dirname(os.path.abspath(__file__)), "flood.py")
-
-
-def _cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as stat:
-        fields = stat.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _bound_socket() -> socket.socket:
@@ -94,7 +88,7 @@ def main() -> int:
             )
         round_trips_ms: list[float] = []
         timesyncs = 0
-        cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
+        cpu0, wall0 = cpu_s(proc.pid), time.monotonic()
         next_setpoint = next_timesync = wall0
         while (now := time.monotonic()) < wall0 + args.seconds:
             if now >= next_timesync:
@@ -117,22 +111,20 @@ def main() -> int:
                         if link == 0 and key[1] == "TIMESYNC" and msg.tc1 != 0:
                             round_trips_ms.append((time.monotonic_ns() - msg.ts1) / 1e6)
             time.sleep(0.002)
-        cpu1, wall1 = _cpu_s(proc.pid), time.monotonic()
+        cpu1, wall1 = cpu_s(proc.pid), time.monotonic()
         flooded = json.loads(flood.communicate(timeout=30)[0]) if flood else None
     finally:
-        proc.terminate()
-        proc.wait(10)
+        stop(proc, timeout_s=10)
     wall = wall1 - wall0
     print(f"SITL CPU share: {100 * (cpu1 - cpu0) / wall:.1f} % of one core over {wall:.0f} s")
     for link, name in enumerate(("offboard", "gcs")):
         rates = {k[1]: round(v / wall, 1) for k, v in sorted(counts.items()) if k[0] == link}
         print(f"{name} link, messages per second: {rates}")
-    trips = sorted(round_trips_ms)
-    if trips:
-        p50, p99 = trips[len(trips) // 2], trips[min(len(trips) - 1, int(0.99 * len(trips)))]
+    if round_trips_ms:
+        trip = percentile_stats(round_trips_ms)
         print(
-            f"TIMESYNC round trip: {len(trips)}/{timesyncs} answered, "
-            f"p50 {p50:.2f} ms, p99 {p99:.2f} ms, max {trips[-1]:.2f} ms"
+            f"TIMESYNC round trip: {len(round_trips_ms)}/{timesyncs} answered, p50 "
+            f"{trip['p50']:.2f} ms, p99 {trip['p99']:.2f} ms, max {trip['max']:.2f} ms"
         )
     if flooded:
         print(f"flood: {flooded['sent']} datagrams, {flooded['rate_achieved']:.0f}/s")
