@@ -10,8 +10,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 from mavquad.link import MavLink
 from mavquad.telemetry import AUTOPILOT_COMPONENT, Telemetry
 
-FIRST_RETRY_S = 0.25  # the first resend; each later one waits twice as long, up to MAX_RETRY_S
-MAX_RETRY_S = 0.5  # so a lossy link still gets a try every half second (MAVSDK: 0.5 s each)
+FIRST_RETRY_S = 0.25  # the first resend comes this soon
+MAX_RETRY_S = 0.5  # then one every half second, so a lossy link keeps trying (MAVSDK: 0.5 s)
 
 
 def result_name(result: int | None) -> str:
@@ -26,7 +26,7 @@ async def command_long(
     link: MavLink, telemetry: Telemetry, command: int, params=(), timeout_s: float = 3.0
 ) -> int | None:
     """Send command (up to 7 params) and return the result of its final ACK, or None if none
-    arrived within timeout_s.  Resends after FIRST_RETRY_S, doubling up to MAX_RETRY_S, counting
+    arrived within timeout_s.  Resends after FIRST_RETRY_S, then every MAX_RETRY_S, counting
     confirmation; an IN_PROGRESS ack only keeps it waiting."""
     padded = [float(p) for p in params] + [0.0] * (7 - len(params))
     deadline = time.monotonic() + timeout_s
@@ -47,5 +47,5 @@ async def command_long(
                     waiter = telemetry.expect_ack(command)
             return ack.result
         except TimeoutError:
-            wait_s = min(2 * wait_s, MAX_RETRY_S)
+            wait_s = MAX_RETRY_S
     return None

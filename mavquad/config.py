@@ -67,7 +67,7 @@ class ControllerConfig:
     def build_estimator(self, vehicle: Vehicle, initial_state: np.ndarray):
         model = discrete_model(vehicle, self.dt_s, self.motor_lag_in_model)
         if self.estimator == "none":
-            estimator = OpenLoopLag(vehicle, model, hover_wrench(vehicle), initial_state)
+            estimator = OpenLoopLag(vehicle, model, initial_state, hover_wrench(vehicle))
         else:
             estimator = KalmanEstimator(
                 vehicle, model, self.noise, self.measured, initial_state, hover_wrench(vehicle)

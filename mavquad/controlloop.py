@@ -5,8 +5,8 @@ Real time: tick k is due at t0 + k / rate on time.monotonic(), so the loop never
 follows the telemetry's phase (a first-order phase lock, by a fraction of a millisecond a tick)
 so that samples arrive when ticks are due.  A tick runs the moment its sample arrives (so a
 setpoint answers a sample one solve old, not up to a period), or a little after it was due if
-none came.  A tick that runs a whole period late skips the ticks it missed (the estimator
-predicts through them) and counts them as missed deadlines; so does a tick whose setpoint
+none came.  A tick that runs a period past its window's end skips the ticks it missed (the
+estimator predicts through them) and counts them as missed deadlines; so does a tick whose setpoint
 leaves after the next tick was due.  Lockstep (PROTOCOL.md): one tick per telemetry sample, at
 the vehicle's time, which the setpoint echoes.
 
@@ -216,33 +216,33 @@ class ControlLoop:
         WAIT_LATE periods, the moment it comes; without one it runs at the window's end.  due
         follows the samples' arrival (a phase lock), so a setpoint leaves one solve after the
         sample it answers."""
-        period = self.period_s
+        period, telemetry = self.period_s, self.telemetry
+        early_s, late_s = OPEN_EARLY * period, WAIT_LATE * period
         k = max(0, math.ceil((time.monotonic() - self._t0) / period))
         while not self._stopped:
             due = self._t0 + k * period
-            opens_s = due - OPEN_EARLY * period
+            opens_s = due - early_s
             await asyncio.sleep(max(0.0, opens_s - time.monotonic()))
             # one that came before the window is the last tick's, answered or just missed: this
             # tick waits for its own, or a missed sample would hold every later tick a period
-            if self.telemetry.sample.arrival_s < opens_s:
-                left_s = due + WAIT_LATE * period - time.monotonic()
-                await self.telemetry.wait_sample(max(0.0, left_s))
+            if telemetry.sample.arrival_s < opens_s:
+                await telemetry.wait_sample(max(0.0, due + late_s - time.monotonic()))
             if self._stopped:
                 return
             now = time.monotonic()
             behind = int((now - self._t0) / period - WAIT_LATE) - k
-            if behind > 0:
-                self._skipped(behind)
+            if behind > 0:  # ticks never run (the vehicle held the last setpoint)
+                if self.flying:
+                    self.stats.missed_deadlines += behind
                 k += behind
                 due = self._t0 + k * period
             self._k = k
-            self._tick(now, now - due, round((due - self._t0) * 1e6))
+            self._tick(now, now - due, round(k * period * 1e6))
             if self.flying and time.monotonic() > due + period:
                 self.stats.missed_deadlines += 1
             k += 1
-            arrival_s = self.telemetry.sample.arrival_s
-            if now - arrival_s < STALE_S:  # follow the telemetry's phase (modulo one period)
-                error_s = (arrival_s - due + period / 2) % period - period / 2
+            if not telemetry.stale(now):  # follow the telemetry's phase (modulo one period)
+                error_s = (telemetry.sample.arrival_s - due + period / 2) % period - period / 2
                 self._t0 += PHASE_GAIN * error_s
 
     async def _run_lockstep(self) -> None:
@@ -264,11 +264,6 @@ class ControlLoop:
                 continue  # a sample of a tick already answered
             self._k = k  # ticks the vehicle skipped are no deadlines missed: it waits for us
             self._tick(now, now - sample.arrival_s, sample.time_boot_ms * 1000)
-
-    def _skipped(self, ticks: int) -> None:
-        """Ticks that were never run (the vehicle held the last setpoint): missed deadlines."""
-        if self.flying:
-            self.stats.missed_deadlines += ticks
 
     def _tick(self, now: float, late_s: float, time_us: int) -> None:
         """Estimate, look up the reference window, solve, send the setpoint stamped time_us."""

@@ -51,11 +51,18 @@ def _rk4(x, wrench, force, dt, mass, inertia):
 class _Propagator:
     """One control period of the nonlinear model, with the rotor lag when the model has it."""
 
-    def __init__(self, vehicle: Vehicle, model: DiscreteModel):
+    def __init__(self, vehicle: Vehicle, model: DiscreteModel, initial_wrench):
         self.model = model
         self.mass_kg = vehicle.mass_kg
         self.inertia = vehicle.inertia_kg_m2
         self._lag = slice(NX, model.nx)
+        self._initial_wrench = initial_wrench
+
+    def _start_at(self, x: np.ndarray, state: np.ndarray) -> None:
+        """x (the model state) at a measured state, the rotors delivering the initial wrench."""
+        x[:NX] = state
+        if self.model.motor_lag:
+            x[self._lag] = self._initial_wrench
 
     def predict(self, x: np.ndarray, force_ned: np.ndarray, wrench_command) -> np.ndarray:
         """The model state one period on under a held command and a constant force."""
@@ -74,17 +81,15 @@ class _Propagator:
 class OpenLoopLag(_Propagator):
     """No estimation: the measurement is the state, d = 0; rotor-lag states run open loop."""
 
-    def __init__(self, vehicle: Vehicle, model: DiscreteModel, initial_wrench, initial_state):
-        super().__init__(vehicle, model)
-        self._initial_wrench = initial_wrench
+    def __init__(self, vehicle: Vehicle, model: DiscreteModel, initial_state, initial_wrench):
+        super().__init__(vehicle, model, initial_wrench)
         self.x = np.zeros(model.nx)
         self.force_ned = np.zeros(3)
         self.reset(initial_state)
 
     def reset(self, state: np.ndarray) -> None:
         """Start again at a measured state, the rotors at the initial wrench."""
-        self.x[:NX] = state
-        self.x[NX:] = self._initial_wrench if self.model.motor_lag else []
+        self._start_at(self.x, state)
 
     def estimate(self):
         """(state, force) as they stand."""
@@ -113,7 +118,7 @@ class KalmanEstimator(_Propagator):
         initial_state=None,
         initial_wrench=None,
     ):
-        super().__init__(vehicle, model)
+        super().__init__(vehicle, model, initial_wrench)
         nx = model.nx
         n = nx + 3
         self.nx = nx
@@ -128,16 +133,13 @@ class KalmanEstimator(_Propagator):
         process[nx:] = noise.force_walk_n_per_sqrt_s**2 * model.dt_s
         p = solve_discrete_are(f.T, self.c.T, np.diag(process), np.diag(sigmas**2))
         self.gain = p @ self.c.T @ np.linalg.inv(self.c @ p @ self.c.T + np.diag(sigmas**2))
-        self._initial_wrench = initial_wrench
         self.z = np.zeros(n)
         self.reset(np.zeros(NX) if initial_state is None else initial_state)
 
     def reset(self, state: np.ndarray) -> None:
         """Start again at a measured state: the rotors at the initial wrench, no force."""
         self.z[:] = 0.0
-        self.z[:NX] = state
-        if self.model.motor_lag:
-            self.z[NX : self.nx] = self._initial_wrench
+        self._start_at(self.z, state)
 
     def estimate(self):
         """(x̂, d̂) as they stand."""
@@ -175,13 +177,11 @@ class DelayCompensator:
         self._next_tick = tick  # the tick the next command will be sent at
         self.estimator = estimator
         self.tick = tick  # the tick the estimator's state is of
-        self._x, self._force = estimator.estimate()
 
     def restart(self, state: np.ndarray, tick: int) -> None:
         """Start the estimator again at a state measured at tick; the commands sent are kept."""
         self.estimator.reset(state)
         self.tick = tick
-        self._x, self._force = self.estimator.estimate()
 
     def sent(self, tick: int, wrench_command) -> None:
         """Note the command sent at tick; ticks skipped since held the command before, and a
@@ -202,24 +202,20 @@ class DelayCompensator:
         if measurement is not None:
             if measured_tick > self.tick:
                 self._advance(measured_tick - 1 - self.tick, uplink_ticks)
-                self._x, self._force = self.estimator.update(
-                    measurement, self._acting(self.tick, uplink_ticks)
-                )
+                self.estimator.update(measurement, self._acting(self.tick, uplink_ticks))
                 self.tick += 1
             else:
                 self.dropped += 1
         target = min(now_tick + uplink_ticks, self.tick + self.max_ticks)
-        x = self._x
+        x, force = self.estimator.estimate()
         for tick in range(self.tick, target):
-            x = self.estimator.predict(x, self._force, self._acting(tick, uplink_ticks))
-        return x, self._force
+            x = self.estimator.predict(x, force, self._acting(tick, uplink_ticks))
+        return x, force
 
     def _advance(self, ticks: int, uplink_ticks: int) -> None:
         """Run the estimator on without measurements over ticks periods (none if ticks <= 0)."""
         for _ in range(ticks):
-            self._x, self._force = self.estimator.update(
-                None, self._acting(self.tick, uplink_ticks)
-            )
+            self.estimator.update(None, self._acting(self.tick, uplink_ticks))
             self.tick += 1
 
     def _acting(self, tick: int, uplink_ticks: int) -> np.ndarray:

@@ -149,7 +149,7 @@ class MavLink:
         if not 1 <= source_system <= 255 or not 0 <= source_component <= 255:
             raise LinkError("source_system must be 1..255 and source_component 0..255")
         if signing_key is not None and len(signing_key) != KEY_BYTES:
-            raise LinkError("signing_key must be 32 bytes")
+            raise LinkError(f"signing_key must be {KEY_BYTES} bytes")
         if not 0 <= signing_link_id <= 255:
             raise LinkError("signing_link_id must be 0..255")
         if source_port is not None and endpoint.kind != "udpout":

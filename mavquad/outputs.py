@@ -188,8 +188,11 @@ class RatesOutput(AttitudeTargetOutput):
         self.lead = vehicle.motor_time_constant_s / np.array(vehicle.inertia_kg_m2)
 
     def send(self, out: ControlOutput, time_us: int) -> None:
-        thrust = float(self.mixer.normalize(out.wrench)[3])
-        self._send(time_us, _IGNORE_ATTITUDE, _IDENTITY, self.wanted(out), thrust)
+        self._send(time_us, _IGNORE_ATTITUDE, _IDENTITY, self.wanted(out), self.thrust(out))
+
+    def thrust(self, out: ControlOutput) -> float:
+        """The collective thrust to ask for, normalized 0..1."""
+        return float(self.mixer.normalize(out.wrench)[3])
 
     def wanted(self, out: ControlOutput) -> np.ndarray:
         """Body rates to ask for (rad/s): the predicted ones, led by the motor lag."""
@@ -207,11 +210,10 @@ class AttitudeOutput(RatesOutput):
         self.attitude_p = np.asarray(attitude_p or tuple(PX4_ATTITUDE_P.values()), dtype=float)
 
     def send(self, out: ControlOutput, time_us: int) -> None:
-        thrust = float(self.mixer.normalize(out.wrench)[3])
         predicted = quaternion_from_euler(*out.predicted_state[3:6])
         ahead = quaternion_from_rotation_vector(self.wanted(out) / self.attitude_p)
         q = quaternion_multiply(predicted, ahead)  # turned by ω / P in body axes
-        self._send(time_us, _IGNORE_RATES, q, (0.0, 0.0, 0.0), thrust)
+        self._send(time_us, _IGNORE_RATES, q, (0.0, 0.0, 0.0), self.thrust(out))
 
 
 def make_output(name: str, link: MavLink, vehicle: Vehicle, target: int, attitude_p=None) -> Output:

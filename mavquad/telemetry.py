@@ -166,10 +166,10 @@ class Telemetry:
         if self.sample is not None:
             restarted = stamp < self.sample.time_boot_ms - RESTART_BACKSTEP_MS
             self.restarts += restarted
-            if restarted or now - self.sample.arrival_s > STALE_S:
+            if restarted or self.stale(now):
                 self._transits_s.clear()  # after a pause the vehicle's clock may have moved
         self.sample = Sample(state, stamp, now, seq)
-        self._transits_s.append(self.sample.arrival_s - stamp / 1e3)
+        self._transits_s.append(now - stamp / 1e3)
         self._new_sample.set()
 
     async def wait_parameters(self, names, timeout_s: float) -> dict[str, float]:

@@ -194,16 +194,12 @@ class Helix:
         c, s = np.cos(phase), np.sin(phase)
         k = len(t)
         pos = np.column_stack([r * c, r * s, -self.climb_rate_mps * np.maximum(t, 0.0)])
-        # derivatives of (r cos φ, r sin φ) by the chain rule
-        vel = np.column_stack([-r * s * w1, r * c * w1, np.full(k, -self.climb_rate_mps)])
-        acc = np.column_stack([-r * (c * w1**2 + s * w2), r * (-s * w1**2 + c * w2), np.zeros(k)])
-        jerk = np.column_stack(
-            [
-                -r * (-s * w1**3 + 3 * c * w1 * w2 + s * w3),
-                r * (-c * w1**3 - 3 * s * w1 * w2 + c * w3),
-                np.zeros(k),
-            ]
-        )
+        xv, xa, xj = chain_rule(-r * s, -r * c, r * s, w1, w2, w3)  # of r cos φ
+        yv, ya, yj = chain_rule(r * c, -r * s, -r * c, w1, w2, w3)  # of r sin φ
+        zeros = np.zeros(k)
+        vel = np.column_stack([xv, yv, np.full(k, -self.climb_rate_mps)])
+        acc = np.column_stack([xa, ya, zeros])
+        jerk = np.column_stack([xj, yj, zeros])
         vel[t < 0, 2] = 0.0
         return TrajectorySample(pos + self.center_ned, vel, acc, jerk, np.zeros(k), np.zeros(k))
 
