@@ -182,7 +182,9 @@ class ControlLoop:
         return self.telemetry.sample.state[:3]
 
     def _restart_estimator(self, sample: Sample) -> None:
-        self.estimator.restart(sample.state, self._taken_at(sample))
+        """Start the estimate at sample, which counts as used (not fused again)."""
+        self.estimator.restart(sample.state, min(self._taken_at(sample), self._k))
+        self._seq = sample.seq
 
     def _boot_ticks(self, sample: Sample) -> float:
         """Lockstep: periods of the vehicle's time since tick 0 (a whole number if in step)."""
@@ -273,13 +275,12 @@ class ControlLoop:
             self._blind(time_us)
             self._log(sample, None, cpu_s, late_s, math.nan)
             return
-        fresh = sample.seq != self._seq
         if self._stale_since is not None:
             gap_s = sample.arrival_s - self._stale_since
             warn(f"telemetry back after a {gap_s:.2f} s gap: estimator re-initialized")
             self._restart_estimator(sample)
             self._stale_since, self.recovered_s = None, sample.arrival_s
-            fresh = False  # the estimator starts at it
+        fresh = sample.seq != self._seq
         self._seq = sample.seq
         self._sample_k = min(self._taken_at(sample), self._k)  # not after now, whatever delay_s
         uplink = self.uplink_ticks
