@@ -59,6 +59,7 @@ def test_a_late_measurement_is_fused_at_its_own_tick():
     start[:3] = (0.0, 0.0, -1.0)
     measured = start.copy()
     measured[0] = 0.05  # 5 cm from where the estimator starts
+    measured[6] = 1.0  # and moving north at 1 m/s
     estimates = []
     for arrives_at in (1, 4):
         compensator = DelayCompensator(CONFIG.build_estimator(VEHICLE, start), 0, HOVER)
@@ -67,7 +68,11 @@ def test_a_late_measurement_is_fused_at_its_own_tick():
             compensator.sent(k, HOVER)
         estimates.append(x)
     np.testing.assert_allclose(estimates[0], estimates[1], atol=1e-9)
-    assert estimates[0][0] > 0.005  # the measurement moved it
+    fused, _ = compensator.estimator.estimate()  # at tick 1, where the measurement was taken
+    assert fused[0] > 0.005 and fused[6] > 0.1  # the measurement moved it
+    # predicted on from tick 1 to tick 4: at least its estimated speed over two of those ticks
+    # (more, as the force estimate the 5 cm innovation raised also pushes it north)
+    assert estimates[0][0] - fused[0] > 2 * CONFIG.dt_s * fused[6]
     compensator.update(measured, 0, 5)
     assert compensator.dropped == 1
 
@@ -87,9 +92,17 @@ def test_commands_are_kept_by_the_tick_they_were_sent_at():
 def test_a_round_trip_longer_than_the_horizon_cap_still_fuses_every_measurement():
     """Round trip 8 ticks, prediction capped at 5: measurements are still fused at their tick
     (the estimator never runs past the newest one), only the prediction falls short."""
-    state = np.zeros(12)
-    compensator = DelayCompensator(CONFIG.build_estimator(VEHICLE, state), -5, HOVER, 5)
+    speed_mps, dt = 1.0, CONFIG.dt_s
+
+    def moving(tick: int) -> np.ndarray:  # flying north at speed_mps, level, at hover thrust
+        state = np.zeros(12)
+        state[0], state[6] = speed_mps * tick * dt, speed_mps
+        return state
+
+    compensator = DelayCompensator(CONFIG.build_estimator(VEHICLE, moving(-5)), -5, HOVER, 5)
     for k in range(30):
-        compensator.update(state, k - 4, k, uplink_ticks=4)
+        x, _ = compensator.update(moving(k - 4), k - 4, k, uplink_ticks=4)
         compensator.sent(k, HOVER)
     assert compensator.dropped == 0 and compensator.tick == 25
+    # asked for tick 29 + 4 = 33, predicted 5 ticks past the newest measurement (25) only
+    assert x[0] == pytest.approx(speed_mps * 30 * dt, abs=0.3 * speed_mps * dt)

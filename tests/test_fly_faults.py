@@ -17,6 +17,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 from test_integration import PYTHON, fly_command, start_sitl
 
+from mavquad.flightlog import read_csv
 from mavquad.loopback import free_udp_port, stop
 from mavquad.telemetry import Telemetry
 
@@ -216,6 +217,17 @@ def _flying(stats) -> bool:
     return stats["armed"] and stats["mode"] == "EXTERNAL" and stats["time_boot_ms"] > 0
 
 
+FIRST_FLIGHT_ROWS = 50  # flown ticks logged before the first vehicle is killed
+
+
+def _wait_for_rows(csv_path, rows: int, timeout_s: float) -> None:
+    """Until the flight CSV on disk (flushed every 0.5 s) holds at least rows rows."""
+    deadline = time.monotonic() + timeout_s
+    while not (csv_path.exists() and csv_path.read_text().count("\n") > rows):  # + header
+        assert time.monotonic() < deadline, f"fewer than {rows} rows in {csv_path}"
+        time.sleep(0.1)
+
+
 def _start_fly(port: int, log_dir, *extra) -> subprocess.Popen:
     return subprocess.Popen(
         fly_command(port, log_dir, "hover", False, *extra),
@@ -237,6 +249,7 @@ def test_a_restarted_sitl_is_taken_over_again_after_a_new_handshake(tmp_path):
     second = None
     try:
         _wait_for(first_stats, _flying, 30.0)
+        _wait_for_rows(log_dir / "flight.csv", FIRST_FLIGHT_ROWS, 30.0)
         sitl.send_signal(signal.SIGKILL)
         sitl.wait(timeout=10)
         second = start_sitl(port, "generic", False, None, "--stats-file", str(second_stats))
@@ -245,9 +258,10 @@ def test_a_restarted_sitl_is_taken_over_again_after_a_new_handshake(tmp_path):
         assert "the vehicle restarted" in err and "handshake again" in err
         after = json.loads((log_dir / "restart-1" / "summary.json").read_text())
         assert after["pattern"]["rmse_m"] < 0.05
-        assert (log_dir / "flight.csv").stat().st_size > 0  # the first flight's log stays
+        assert len(read_csv(log_dir / "flight.csv")["t"]) >= FIRST_FLIGHT_ROWS  # still there
         stats = _wait_for(second_stats, lambda s: not s["armed"], 10.0)
-        assert stats["accepted"].get("setpoint", 0) > 100  # the new vehicle was flown
+        assert after["ticks"] >= 600  # the new vehicle was flown: take-off and the 4 s hover
+        assert stats["accepted"].get("setpoint", 0) >= after["ticks"]
     finally:
         controller.kill()
         stop(sitl)

@@ -18,7 +18,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavquad import link as link_module
-from mavquad.commands import MAX_RETRY_S, command_long
+from mavquad.commands import FIRST_RETRY_S, MAX_RETRY_S, command_long
 from mavquad.link import LinkError, MavLink
 from mavquad.loopback import free_udp_port
 from mavquad.offboard import ARM_TIMEOUT_S
@@ -448,4 +448,5 @@ def test_a_command_is_resent_every_half_second_until_answered():
     assert result == mavlink2.MAV_RESULT_ACCEPTED
     assert [confirmation for confirmation, _ in heard] == list(range(6))
     gaps = [b - a for (_, a), (_, b) in itertools.pairwise(heard)]
+    assert gaps[0] > FIRST_RETRY_S - 0.05 and min(gaps[1:]) > MAX_RETRY_S - 0.05  # never early
     assert max(gaps) < 1.5 * MAX_RETRY_S  # a loaded host may be late, never a doubling late

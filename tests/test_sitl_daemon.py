@@ -147,15 +147,15 @@ def test_parameters_are_listed_read_and_read_only(generic):
     client.mav.param_request_read_send(1, 1, b"", 0)
     client.wait("PARAM_VALUE", lambda m: m.param_id == "MC_YAW_P", since=since, timeout=3)
     client.wait("PARAM_VALUE", lambda m: m.param_id == "MC_ROLL_P", since=since, timeout=3)
+    before_unknown = client.mark()
     client.mav.param_request_read_send(1, 1, b"NO_SUCH_P", -1)
-    before_set = client.mark()
     client.mav.param_set_send(1, 1, b"MC_ROLL_P", 99.0, mavlink2.MAV_PARAM_TYPE_REAL32)
-    kept = client.wait("PARAM_VALUE", since=before_set, timeout=3)
+    kept = client.wait("PARAM_VALUE", since=before_unknown, timeout=3)
     assert kept.param_id == "MC_ROLL_P"
     assert kept.param_value == pytest.approx(expected["MC_ROLL_P"], rel=1e-6)
     client.wait("STATUSTEXT", lambda m: "read-only" in m.text, since=since, timeout=3)
-    answers = [m for m in client.history[since:] if m.get_type() == "PARAM_VALUE"]
-    assert not any(m.param_id == "NO_SUCH_P" for m in answers)
+    answers = [m for m in client.history[before_unknown:] if m.get_type() == "PARAM_VALUE"]
+    assert answers == [kept]  # the unknown name got no answer, under any name
 
 
 def test_mission_lists_are_empty(generic):
