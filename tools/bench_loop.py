@@ -13,21 +13,29 @@ N = 20 flying the figure-eight; numbers from the controller's summary.json and f
   period: the rate the loop would hold on a host that never took the CPU away;
 - a lockstep flight of --lockstep-seconds: its real-time factor (simulated / wall seconds);
 - the host itself: how long a busy loop with nothing to wait for is kept off the CPU (the
-  stalls every deadline above also suffers), and the load average before the runs.
+  stalls every deadline above also suffers), and the load average before the runs;
+- a full garbage collection with the controller's modules, MPC and estimator loaded, before
+  and after `gc.freeze()` (what both daemons do once set up): how long it would stall a tick.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
+import mavquad.offboard  # noqa: F401  (the controller daemon's modules, for gc_pause)
 from mavquad.config import ControllerConfig
+from mavquad.heap import freeze_heap
 from mavquad.loopback import cpu_s, free_udp_port
 from mavquad.trajectories import mission, pattern_segments
 from mavquad.vehicle import load_vehicle
@@ -112,6 +120,28 @@ def fly(rate_hz: float, flight_s: float, lockstep: bool = False) -> dict:
     }
 
 
+def gc_pause(repeats: int = 5) -> dict:
+    """Median time (ms) of a full collection over the heap of a set-up controller, before and
+    after freeze_heap(), and how many objects the collector tracked before."""
+    vehicle, config = load_vehicle("default"), ControllerConfig()
+    solver = (config.build_controller(vehicle), config.build_estimator(vehicle, np.zeros(12)))
+
+    def collect_ms() -> float:
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            gc.collect()
+            times.append((time.perf_counter() - start) * 1e3)
+        return statistics.median(times)
+
+    tracked, before_ms = len(gc.get_objects()), collect_ms()
+    freeze_heap()
+    after_ms = collect_ms()
+    gc.unfreeze()
+    del solver  # kept alive, like the daemon's, until measured
+    return {"objects_tracked": tracked, "full_collection_ms": before_ms, "frozen_ms": after_ms}
+
+
 def host_stalls(seconds: float) -> dict:
     """Gaps in a busy loop: time the host took the CPU away from a process that never waits."""
     gaps = []
@@ -149,6 +179,7 @@ def main() -> int:
         "trajectory": TRAJECTORY,
     }
     result["host"]["busy_loop"] = host_stalls(2.0 if args.quick else 5.0)
+    result["gc"] = gc_pause()
     result["realtime_100hz"] = fly(100.0, args.seconds)
     searched = [fly(float(rate), args.rate_seconds) for rate in args.rates.split(",")]
     held = [r["rate_hz"] for r in searched if r["deadline_share"] >= DEADLINE_SHARE]

@@ -182,10 +182,14 @@ def scenario_blackout(folder: Path, start_s: float = 14.0, length_s: float = 2.0
     blackout_at = flight.relay_started + start_s
     seen = flight.heartbeats(lambda h: bool(h) and h[-1][1] == HOLD, start_s + length_s + 10.0)
     holds = [t for t, mode, _ in seen if mode == HOLD]
+    flown_again = (EXTERNAL, True)  # armed, on the controller's stream again
+    back = flight.heartbeats(lambda h: bool(h) and h[-1][1:] == flown_again, 10.0) if holds else []
     code = flight.wait_flight()
     result = flight.finish()
     result["failsafe_reaction_s"] = holds[0] - blackout_at if holds else None
-    result["controller_took_back_over"] = code == 0
+    taken_back = bool(back) and back[-1][1:] == flown_again
+    result["controller_took_back_over"] = taken_back and code == 0
+    result["taken_back_after_hold_s"] = back[-1][0] - holds[0] if taken_back else None
     return result
 
 
