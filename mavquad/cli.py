@@ -14,9 +14,9 @@ EXIT_USAGE = 2
 
 
 def _experiment(args) -> int:
-    from mavquad.experiments import NAMES, run_all, run_experiment
-    from mavquad.tables import table_ii, table_iii
-    from mavquad.vehicle import load_vehicle
+    from mavquad.analysis.experiments import NAMES, run_all, run_experiment
+    from mavquad.analysis.tables import table_ii, table_iii
+    from mavquad.core.vehicle import load_vehicle
 
     controllers = ("mpc", "lqr") if args.controller == "both" else (args.controller,)
     out = Path(args.out)
@@ -40,14 +40,14 @@ def _experiment(args) -> int:
 
 
 def _report(args) -> int:
-    from mavquad.report import report
+    from mavquad.analysis.report import report
 
     print(json.dumps(report(Path(args.log_dir)), indent=2))
     return 0
 
 
 def _plot(args) -> int:
-    from mavquad.report import plot
+    from mavquad.analysis.report import plot
 
     for path in plot(Path(args.log_dir)):
         print(path)
@@ -55,7 +55,7 @@ def _plot(args) -> int:
 
 
 def _fly(args) -> int:
-    from mavquad.offboard import run_from_args
+    from mavquad.offboard.args import run_from_args
 
     return run_from_args(args)
 
@@ -81,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     plot.set_defaults(func=_plot)
 
     fly = sub.add_parser("fly", help="fly a MAVLink vehicle offboard (mavquad-sitl, PX4, ...)")
-    from mavquad.offboard import add_arguments
+    from mavquad.offboard.args import add_arguments
 
     add_arguments(fly)
     fly.set_defaults(func=_fly)

@@ -1,7 +1,8 @@
 """The SITL autopilot's own control loops: body rate, attitude and position (hold, land, takeoff).
 
 They stand in for PX4's mc_rate_control, mc_att_control and mc_pos_control. They belong to the
-simulated autopilot, not to mavquad's controller: nothing here imports mavquad.control or mpc.
+simulated autopilot, not to mavquad's controller: nothing here imports mavquad.control.common or
+mpc.
 Gains follow from the vehicle: the rate loop's bandwidth from the motor time constant, torques
 from the inertia, and each outer loop a few times slower than the loop inside it.
 
@@ -15,15 +16,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mavquad.frames import (
+from mavquad.core.frames import (
     euler_from_quaternion,
     euler_from_rotation,
     quaternion_from_euler,
     quaternion_multiply,
     rotation_body_to_ned,
 )
-from mavquad.mixer import Mixer
-from mavquad.vehicle import GRAVITY_MPS2, Vehicle
+from mavquad.core.mixer import Mixer
+from mavquad.core.vehicle import GRAVITY_MPS2, Vehicle
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]

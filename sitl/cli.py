@@ -12,8 +12,8 @@ import logging
 import signal
 import sys
 
-from mavquad.signing import load_key
-from mavquad.vehicle import load_vehicle
+from mavquad.core.vehicle import load_vehicle
+from mavquad.mavlink.signing import load_key
 from sitl.config import TABLE_FLAG_HELP, TABLE_FLAGS, build_config, option_fields, read_toml
 from sitl.server import SitlServer
 

@@ -2,7 +2,8 @@
 
 Precedence: the defaults below < the TOML file (`--config FILE`) < flags given on the command
 line. TOML keys are the flag names with underscores (`physics_rate_hz = 500`), plus two tables:
-`[wind]` (passed to `sitl.wind.wind_from_config`) and `[noise]` (to `SensorNoise.from_config`).
+`[wind]` (passed to `mavquad.sim.wind.wind_from_config`) and `[noise]` (to
+`SensorNoise.from_config`).
 A few flags write into those tables, e.g. `--wind-ned` sets `wind.constant_ned`.
 """
 

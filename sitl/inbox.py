@@ -2,7 +2,7 @@
 
 The links have already dropped bad frames (and, with a key, anything not signed with it).
 Here nothing a peer sends may stop the daemon or reach the vehicle unchecked: setpoints and
-commands are validated (sitl.setpoints, sitl.commands), input for other systems or that must
+commands are validated (sitl.setpoints, sitl.command_handler), input for other systems or that must
 not be flown is counted by kind, and refusals are told through a Throttle so that a flood of
 bad commands cannot become a flood of STATUSTEXT.
 """
@@ -15,10 +15,10 @@ from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl.commands import Command, Reply
+from sitl.command_handler import Command, Reply
 from sitl.params import Parameters, parameter_table
-from sitl.report import Throttle
 from sitl.setpoints import SetpointError, actuator_setpoint, attitude_setpoint
+from sitl.throttle import Throttle
 
 if TYPE_CHECKING:
     from sitl.server import SitlServer

@@ -21,18 +21,17 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavquad.core.vehicle import Vehicle
 from mavquad.heap import freeze_heap
-from mavquad.link import LinkError, MavLink
-from mavquad.transports import parse_url
-from mavquad.vehicle import Vehicle
-from sitl.commands import CommandHandler
+from mavquad.mavlink.link import LinkError, MavLink
+from mavquad.mavlink.transports import parse_url
+from sitl.command_handler import CommandHandler
 from sitl.config import SitlConfig
 from sitl.counters import Counters
 from sitl.inbox import COMPONENT_ID, SYSTEM_ID, Inbox
 from sitl.profiles import PROFILES
-from sitl.report import ChangedLines, link_rejection_line, link_rejections, write_json
-from sitl.simulator import Simulator
-from sitl.telemetry import (
+from sitl.simulated_vehicle import Simulator
+from sitl.streams import (
     SIM,
     TICK_MESSAGES,
     WALL,
@@ -41,6 +40,7 @@ from sitl.telemetry import (
     default_rates_hz,
     statustext_messages,
 )
+from sitl.throttle import ChangedLines, link_rejection_line, link_rejections, write_json
 
 logger = logging.getLogger("sitl")
 

@@ -16,10 +16,10 @@ from pathlib import Path
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mavquad.link import signing_now
+from mavquad.core.vehicle import load_vehicle
 from mavquad.loopback import free_udp_port
-from mavquad.outputs import hover_controls
-from mavquad.vehicle import load_vehicle
+from mavquad.mavlink.link import signing_now
+from mavquad.offboard.outputs import hover_controls
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_VEHICLE = load_vehicle()

@@ -7,12 +7,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mavquad.control import LQRController, Weights
-from mavquad.linear import discrete_model
-from mavquad.mpc import MPCController
-from mavquad.reference import flat_reference
-from mavquad.trajectories import Hover, SmoothMove
-from mavquad.vehicle import load_vehicle
+from mavquad.control.common import Weights
+from mavquad.control.lqr import LQRController
+from mavquad.control.mpc import MPCController
+from mavquad.core.linear import discrete_model
+from mavquad.core.vehicle import load_vehicle
+from mavquad.planning.flatness import flat_reference
+from mavquad.planning.trajectories import Hover, SmoothMove
 
 VEHICLE = load_vehicle()
 MODEL = discrete_model(VEHICLE, 0.01)

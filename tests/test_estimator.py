@@ -3,15 +3,15 @@
 import numpy as np
 import pytest
 
-from mavquad.config import ControllerConfig
-from mavquad.estimator import DelayCompensator
-from mavquad.metrics import flight_metrics
-from mavquad.model import hover_wrench
-from mavquad.simulate import fly
-from mavquad.trajectories import Helix, Hover
-from mavquad.vehicle import load_vehicle
-from sitl.physics import Plant
-from sitl.wind import ConstantWind
+from mavquad.analysis.metrics import flight_metrics
+from mavquad.control.config import ControllerConfig
+from mavquad.core.dynamics import hover_wrench
+from mavquad.core.vehicle import load_vehicle
+from mavquad.estimation.delay import DelayCompensator
+from mavquad.planning.trajectories import Helix, Hover
+from mavquad.sim.physics import Plant
+from mavquad.sim.runner import fly
+from mavquad.sim.wind import ConstantWind
 
 VEHICLE = load_vehicle()
 CONFIG = ControllerConfig()

@@ -7,9 +7,9 @@ import sys
 import numpy as np
 import pytest
 
-from mavquad.config import ControllerConfig
-from mavquad.experiments import experiment_runs, fly_run, run_experiment
-from mavquad.vehicle import load_vehicle
+from mavquad.analysis.experiments import experiment_runs, fly_run, run_experiment
+from mavquad.control.config import ControllerConfig
+from mavquad.core.vehicle import load_vehicle
 
 VEHICLE = load_vehicle()
 

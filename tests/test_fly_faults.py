@@ -17,9 +17,9 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 from test_integration import PYTHON, fly_command, start_sitl
 
-from mavquad.flightlog import read_csv
+from mavquad.analysis.flightlog import read_csv
 from mavquad.loopback import free_udp_port, stop
-from mavquad.telemetry import Telemetry
+from mavquad.mavlink.telemetry import Telemetry
 
 FLY_TIMEOUT_S = 120
 

@@ -7,7 +7,8 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from mavquad.frames import (
+from mavquad.core.dynamics import derivative, hover_wrench
+from mavquad.core.frames import (
     euler_from_quaternion,
     euler_from_rotation,
     euler_rate_matrix,
@@ -17,9 +18,8 @@ from mavquad.frames import (
     rotation_body_to_ned,
     tilt_rad,
 )
-from mavquad.mixer import Mixer
-from mavquad.model import derivative, hover_wrench
-from mavquad.vehicle import load_vehicle
+from mavquad.core.mixer import Mixer
+from mavquad.core.vehicle import load_vehicle
 
 angles = st.tuples(st.floats(-3.0, 3.0), st.floats(-1.5, 1.5), st.floats(-3.1, 3.1))
 

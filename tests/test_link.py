@@ -1,4 +1,5 @@
-"""mavquad.link over real sockets on 127.0.0.1, a pty pair, and tlogs read back by pymavlink;
+"""mavquad.mavlink.link over real sockets on 127.0.0.1, a pty pair, and tlogs read back by
+pymavlink;
 commands resent over it."""
 
 from __future__ import annotations
@@ -17,12 +18,12 @@ from hypothesis import strategies as st
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mavquad import link as link_module
-from mavquad.commands import FIRST_RETRY_S, MAX_RETRY_S, command_long
-from mavquad.link import LinkError, MavLink
 from mavquad.loopback import free_udp_port
-from mavquad.offboard import ARM_TIMEOUT_S
-from mavquad.telemetry import Telemetry
+from mavquad.mavlink import link as link_module
+from mavquad.mavlink.commands import FIRST_RETRY_S, MAX_RETRY_S, command_long
+from mavquad.mavlink.link import LinkError, MavLink
+from mavquad.mavlink.telemetry import Telemetry
+from mavquad.offboard.flight import ARM_TIMEOUT_S
 
 KEY = bytes.fromhex("8f3c1ad95be2470c66a1d0e4b9f27c3185d40e6fa2b7c91e03d5f8a6b4c27e19")
 HEARTBEAT = mavlink2.MAVLINK_MSG_ID_HEARTBEAT

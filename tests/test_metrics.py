@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mavquad.metrics import flight_metrics, steady_state_error_m, step_response
+from mavquad.analysis.metrics import flight_metrics, steady_state_error_m, step_response
 
 TAU_S = 0.5
 

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from mavquad.linear import continuous_model, discrete_model, discretize
-from mavquad.lqr import dlqr, lqr
-from mavquad.model import NX, derivative, force_input_matrix, hover_jacobians, hover_wrench
-from mavquad.vehicle import load_vehicle
+from mavquad.control.lqr import dlqr, lqr
+from mavquad.core.dynamics import NX, derivative, force_input_matrix, hover_jacobians, hover_wrench
+from mavquad.core.linear import continuous_model, discrete_model, discretize
+from mavquad.core.vehicle import load_vehicle
 
 
 @pytest.fixture(params=["default", "crazyflie"])

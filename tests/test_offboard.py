@@ -1,7 +1,7 @@
 """`mavquad fly` end to end over real UDP on 127.0.0.1, against a small fake autopilot.
 
 The fake (below) is a pymavlink autopilot in a thread: HEARTBEAT, COMMAND_ACKs, and ATTITUDE +
-LOCAL_POSITION_NED of the in-process `sitl.physics.Plant`, flown by the
+LOCAL_POSITION_NED of the in-process `mavquad.sim.physics.Plant`, flown by the
 SET_ACTUATOR_CONTROL_TARGET it receives (through `Mixer.denormalize`), in real time at 100 Hz
 or in lockstep.  The controller runs as a subprocess, as a user would start it.
 """
@@ -22,13 +22,13 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mavquad.controlloop import FLIGHT_COLUMNS
-from mavquad.flightlog import read_csv
-from mavquad.mixer import Mixer
-from mavquad.model import hover_wrench
-from mavquad.trajectories import LANDING_BELOW_M
-from mavquad.vehicle import load_vehicle
-from sitl.physics import Plant
+from mavquad.analysis.flightlog import read_csv
+from mavquad.core.dynamics import hover_wrench
+from mavquad.core.mixer import Mixer
+from mavquad.core.vehicle import load_vehicle
+from mavquad.offboard.loop import FLIGHT_COLUMNS
+from mavquad.planning.trajectories import LANDING_BELOW_M
+from mavquad.sim.physics import Plant
 
 ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
 EXTERNAL = 1  # PROTOCOL.md: generic custom_mode in which actuator setpoints are applied

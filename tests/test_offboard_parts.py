@@ -12,16 +12,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mavquad.config import ControllerConfig
-from mavquad.control import ControlOutput
-from mavquad.flightlog import read_csv
-from mavquad.frames import quaternion_from_euler
-from mavquad.mixer import Mixer
-from mavquad.model import hover_wrench
-from mavquad.outputs import autopilot_for, make_output
-from mavquad.recorder import FLUSH_PERIOD_S, CsvRecorder
-from mavquad.telemetry import LANDED_HOLD_S, STALE_S, Telemetry
-from mavquad.trajectories import (
+from mavquad.analysis.flightlog import read_csv
+from mavquad.control.common import ControlOutput
+from mavquad.control.config import ControllerConfig
+from mavquad.core.dynamics import hover_wrench
+from mavquad.core.frames import quaternion_from_euler
+from mavquad.core.mixer import Mixer
+from mavquad.core.vehicle import load_vehicle
+from mavquad.mavlink.telemetry import LANDED_HOLD_S, STALE_S, Telemetry
+from mavquad.offboard.outputs import autopilot_for, make_output
+from mavquad.offboard.recorder import FLUSH_PERIOD_S, CsvRecorder
+from mavquad.planning.trajectories import (
     LANDING_BELOW_M,
     Helix,
     Segment,
@@ -32,7 +33,6 @@ from mavquad.trajectories import (
     mission,
     pattern_segments,
 )
-from mavquad.vehicle import load_vehicle
 from sitl.autopilot import AttitudeController, gains_for_vehicle
 
 VEHICLE = load_vehicle("default")

@@ -4,7 +4,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from mavquad.plots import plot_flight, plot_openloop
+from mavquad.analysis.plots import plot_flight, plot_openloop
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 FLIGHT_PNGS = {"path3d.png", "position.png", "attitude.png", "inputs.png"}

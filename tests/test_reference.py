@@ -6,9 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from mavquad.frames import euler_rate_matrix
-from mavquad.reference import fastest_feasible_duration, flat_reference, reference_margins
-from mavquad.trajectories import (
+from mavquad.core.frames import euler_rate_matrix
+from mavquad.core.vehicle import load_vehicle
+from mavquad.planning.flatness import fastest_feasible_duration, flat_reference, reference_margins
+from mavquad.planning.trajectories import (
     FigureEight,
     Helix,
     SCurveProfile,
@@ -16,7 +17,6 @@ from mavquad.trajectories import (
     Waypoints,
     smoothstep7,
 )
-from mavquad.vehicle import load_vehicle
 
 VEHICLE = load_vehicle()
 DT = 0.001

@@ -1,4 +1,5 @@
-"""Tests for sitl.sensors: noise statistics, exactness at zero sigma, yaw wrap, validation."""
+"""Tests for mavquad.sim.sensors: noise statistics, exactness at zero sigma, yaw wrap,
+validation."""
 
 import math
 
@@ -7,7 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from sitl.sensors import SensorNoise
+from mavquad.sim.sensors import SensorNoise
 
 SIGMAS = {
     "sigma_position_m": 0.5,

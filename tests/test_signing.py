@@ -12,7 +12,7 @@ from pathlib import Path
 from pymavlink.dialects.v20 import common as mavlink2
 from sitl_harness import HOVER_THRUST, Sender, start, wait_stats
 
-from mavquad.link import signing_now
+from mavquad.mavlink.link import signing_now
 
 KEY = bytes.fromhex("3a7f0c9e51d24b86a0e7f3c2195d8b64e2a90f1c7b3d5e8a46c1f09b2d7e3a58")
 WRONG = bytes.fromhex("c41e8a2f7b9d03e65a1c8f4b2e7d90a36f5b1c8e2d4a7f90b3c6e1d5a8f27b4c")

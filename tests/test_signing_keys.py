@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from mavquad.signing import SigningKeyError, create_key, load_key
+from mavquad.mavlink.signing import SigningKeyError, create_key, load_key
 
 
 def test_created_key_is_private_and_loads(tmp_path):

@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from mavquad.frames import quaternion_from_euler, rotation_body_to_ned
-from mavquad.mixer import Mixer
-from mavquad.vehicle import load_vehicle
+from mavquad.core.frames import quaternion_from_euler, rotation_body_to_ned
+from mavquad.core.mixer import Mixer
+from mavquad.core.vehicle import load_vehicle
+from mavquad.sim.physics import Plant
 from sitl.autopilot import (
     InnerLoops,
     PositionController,
@@ -19,10 +20,9 @@ from sitl.autopilot import (
 )
 from sitl.commander import ACCEPTED, TEMPORARILY_REJECTED, Commander
 from sitl.config import SitlConfig
-from sitl.physics import Plant
 from sitl.profiles import GENERIC, PX4, Mode
 from sitl.setpoints import ActuatorSetpoint, AttitudeSetpoint
-from sitl.simulator import Simulator
+from sitl.simulated_vehicle import Simulator
 
 LOOP_DT_S = 0.004  # 250 Hz, as the SITL runs them
 HOVER = [0.0, 0.0, -100.0] + [0.0] * 9  # high enough never to meet the ground

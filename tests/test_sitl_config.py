@@ -7,14 +7,14 @@ from types import SimpleNamespace
 
 import pytest
 
+from mavquad.sim.wind import CompositeWind
 from sitl.cli import build_parser
 from sitl.config import SitlConfig, build_config, read_toml
 from sitl.counters import Counters
-from sitl.report import ChangedLines, Throttle
 from sitl.setpoints import SetpointError, actuator_setpoint, attitude_setpoint
-from sitl.simulator import build_noise, build_wind
-from sitl.telemetry import EARTH_RADIUS_M, SIM, WALL, Schedule, ned_to_global, statustext_messages
-from sitl.wind import CompositeWind
+from sitl.simulated_vehicle import build_noise, build_wind
+from sitl.streams import EARTH_RADIUS_M, SIM, WALL, Schedule, ned_to_global, statustext_messages
+from sitl.throttle import ChangedLines, Throttle
 
 
 def flags(*argv: str) -> dict:

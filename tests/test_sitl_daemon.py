@@ -11,8 +11,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 from sitl_harness import HOVER_THRUST, ROOT, Client, sitl_command, start
 
+from mavquad.core.vehicle import load_vehicle
 from mavquad.loopback import free_udp_port
-from mavquad.vehicle import load_vehicle
 from sitl.autopilot import gains_for_vehicle
 
 ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED

@@ -23,10 +23,10 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 from sitl_harness import HOVER_THRUST, ROOT, Client, Sender, Sitl, sitl_command, start, wait_stats
 
+from mavquad.core.vehicle import load_vehicle
 from mavquad.loopback import cpu_s, free_udp_port
-from mavquad.vehicle import load_vehicle
+from mavquad.sim.physics import Plant
 from sitl.config import SitlConfig
-from sitl.physics import Plant
 from sitl.server import SitlServer
 
 ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
@@ -169,10 +169,10 @@ def inproc():
     server = SitlServer(config, load_vehicle("default"))
     loop.run_until_complete(server.open_links())
     errors = _Errors()
-    for name in ("sitl", "mavquad.link"):
+    for name in ("sitl", "mavquad.mavlink.link"):
         logging.getLogger(name).addHandler(errors)
     yield server, errors, sink.getsockname()
-    for name in ("sitl", "mavquad.link"):
+    for name in ("sitl", "mavquad.mavlink.link"):
         logging.getLogger(name).removeHandler(errors)
     loop.run_until_complete(server.close())
     loop.close()

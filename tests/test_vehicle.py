@@ -2,7 +2,7 @@
 
 import pytest
 
-from mavquad.vehicle import VehicleError, builtin_vehicles, load_vehicle
+from mavquad.core.vehicle import VehicleError, builtin_vehicles, load_vehicle
 
 GOOD = """
 name = "test"

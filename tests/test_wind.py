@@ -1,4 +1,4 @@
-"""Tests for sitl.wind: interface, gust shape, Dryden statistics and config validation."""
+"""Tests for mavquad.sim.wind: interface, gust shape, Dryden statistics and config validation."""
 
 import math
 
@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from sitl.wind import (
+from mavquad.sim.wind import (
     CompositeWind,
     ConstantWind,
     DiscreteGust,

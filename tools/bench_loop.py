@@ -33,12 +33,12 @@ from pathlib import Path
 
 import numpy as np
 
-import mavquad.offboard  # noqa: F401  (the controller daemon's modules, for gc_pause)
-from mavquad.config import ControllerConfig
+import mavquad.offboard.flight  # noqa: F401  (the controller daemon's modules, for gc_pause)
+from mavquad.control.config import ControllerConfig
+from mavquad.core.vehicle import load_vehicle
 from mavquad.heap import freeze_heap
 from mavquad.loopback import cpu_s, free_udp_port
-from mavquad.trajectories import mission, pattern_segments
-from mavquad.vehicle import load_vehicle
+from mavquad.planning.trajectories import mission, pattern_segments
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -24,14 +24,14 @@ import time
 
 import numpy as np
 
-from mavquad.config import ControllerConfig
-from mavquad.control import model_reference
-from mavquad.experiments import experiment_runs, fly_run
-from mavquad.mpc import CHECK_TERMINATION_EVERY, SLACK_LINEAR, SLACK_QUADRATIC
-from mavquad.simulate import fly
-from mavquad.trajectories import Helix
-from mavquad.vehicle import load_vehicle
-from sitl.physics import Plant
+from mavquad.analysis.experiments import experiment_runs, fly_run
+from mavquad.control.common import model_reference
+from mavquad.control.config import ControllerConfig
+from mavquad.control.mpc import CHECK_TERMINATION_EVERY, SLACK_LINEAR, SLACK_QUADRATIC
+from mavquad.core.vehicle import load_vehicle
+from mavquad.planning.trajectories import Helix
+from mavquad.sim.physics import Plant
+from mavquad.sim.runner import fly
 
 
 class Recorder:

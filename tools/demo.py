@@ -16,7 +16,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from mavquad.config import CONTROLLERS
+from mavquad.control.config import CONTROLLERS
 from mavquad.loopback import free_udp_port, stop
 from sitl.profiles import PROFILES
 

@@ -22,10 +22,10 @@ import time
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavquad.analysis.metrics import percentile_stats
+from mavquad.core.vehicle import load_vehicle
 from mavquad.loopback import cpu_s, stop
-from mavquad.metrics import percentile_stats
-from mavquad.outputs import hover_controls
-from mavquad.vehicle import load_vehicle
+from mavquad.offboard.outputs import hover_controls
 
 HOVER_THRUST = float(hover_controls(load_vehicle())[3])
 TIMESYNC_PERIOD_S = 0.1

@@ -1,0 +1,1 @@
+"""After a flight: metrics, logs, plots, the paper's tables and experiments, reports."""

@@ -1,0 +1,279 @@
+"""The paper's experiments, in process: open loop, step, line, spiral, noise, wind, mismatch.
+
+Each experiment is a list of runs (a label, a controller configuration and a plant set-up);
+`run_experiment` flies them, writes metrics.json, one CSV per run and paper-style plots into
+its folder, and returns the metrics.  Positions from the paper (z up) enter through
+`frames.paper_to_ned`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from mavquad.analysis.flightlog import write_csv
+from mavquad.analysis.metrics import flight_metrics, steady_state_error_m
+from mavquad.analysis.plots import plot_flight, plot_openloop
+from mavquad.control.config import ControllerConfig
+from mavquad.core.frames import paper_to_ned
+from mavquad.core.linear import continuous_model
+from mavquad.core.vehicle import Vehicle, load_vehicle
+from mavquad.estimation.kalman import MEASURED_POSE, NoiseLevels
+from mavquad.planning.paper import STEP_TARGET_PAPER, step_trajectory
+from mavquad.planning.trajectories import HELIX_PERIOD_S, Helix, Hover, SmoothMove, TrajectorySample
+from mavquad.sim.physics import Plant
+from mavquad.sim.runner import fly
+from mavquad.sim.sensors import SensorNoise
+from mavquad.sim.wind import CompositeWind, ConstantWind, DrydenTurbulence
+
+NAMES = ("openloop", "step", "line", "spiral", "noise", "wind", "mismatch")
+WIND_50_KMH_MPS = 50 / 3.6
+WIND_RISE_S = 3.0
+LIGHT_W20_MPS = 15 * 0.514444  # MIL-F-8785C light turbulence: 15 knots at 20 ft
+DRYDEN_WIDE_TILT_DEG = 55.0
+RAW_STEP_AT_S = 0.5
+
+
+class SetpointStep:
+    """The paper's own step: the set-point jumps from `start` to `end` at `at_s`, with no
+    feed-forward, so the controller alone decides how to get there (and what to violate)."""
+
+    def __init__(self, start_ned, end_ned, at_s: float):
+        self.start_ned = np.asarray(start_ned, dtype=float)
+        self.end_ned = np.asarray(end_ned, dtype=float)
+        self.at_s = at_s
+
+    def sample(self, t) -> TrajectorySample:
+        t = np.asarray(t, dtype=float)
+        sample = Hover(self.start_ned).sample(t)
+        sample.pos[t >= self.at_s] = self.end_ned
+        return sample
+
+
+@dataclass
+class Run:
+    """One flight of an experiment."""
+
+    label: str
+    config: ControllerConfig
+    trajectory: object
+    duration_s: float
+    plant_vehicle: Vehicle | None = None  # None: the controller's own vehicle
+    wind: object = None
+    sensors: SensorNoise | None = None
+    ground_z_ned_m: float = 0.0
+    metrics_options: dict = field(default_factory=dict)
+    initial_offset: tuple = ()  # added to the 12-state at the start (state index, value) pairs
+
+
+def _both(config: ControllerConfig, **run) -> list[Run]:
+    """The same run with MPC and with LQR."""
+    return [Run(c, replace(config, controller=c), **run) for c in ("mpc", "lqr")]
+
+
+def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConfig) -> list[Run]:
+    """The runs that make up one experiment."""
+    helix = Helix(paper_to_ned((0.0, 0.0, 1.0)), 1.0, HELIX_PERIOD_S, 0.1)
+    hover = Hover(paper_to_ned((0.0, 0.0, 2.0)))
+    after_first_period = {"rmse_after_s": HELIX_PERIOD_S}
+    if name == "openloop":
+        # the hover wrench fed forward from a half-degree roll error: nothing pulls it back
+        feed_forward = replace(base, controller="openloop", estimator="none")
+        return [Run("openloop", feed_forward, hover, 4.0, initial_offset=((3, math.radians(0.5)),))]
+    if name == "step":
+        # the paper starts at rest at its origin in the air: the ground is 5 m below
+        options = {"step_axes": ("x", "y", "z")}
+        shaped = _both(
+            base,
+            trajectory=step_trajectory(vehicle, base),
+            duration_s=5.0,
+            ground_z_ned_m=5.0,
+            metrics_options=options,
+        )
+        raw = SetpointStep(np.zeros(3), paper_to_ned(STEP_TARGET_PAPER), RAW_STEP_AT_S)
+        unshaped = [
+            Run(
+                f"{c}_raw",
+                replace(base, controller=c),
+                raw,
+                5.0 + RAW_STEP_AT_S,
+                ground_z_ned_m=5.0,
+                metrics_options=options,
+            )
+            for c in ("mpc", "lqr")
+        ]
+        return shaped + unshaped
+    if name == "line":
+        line = SmoothMove(paper_to_ned((0, 1, 3)), paper_to_ned((2, 2, 5)), 4.0, t_start_s=1.0)
+        return _both(base, trajectory=line, duration_s=8.0)
+    if name == "spiral":
+        return _both(
+            base,
+            trajectory=helix,
+            duration_s=3 * HELIX_PERIOD_S,
+            metrics_options=after_first_period,
+        )
+    if name == "noise":
+        # the filter is told the sensors' noise, and estimates the force more slowly to match
+        sensed = NoiseLevels(
+            position_m=0.02, attitude_rad=math.radians(0.5), force_walk_n_per_sqrt_s=0.1
+        )
+        noisy = replace(base, noise=sensed, measured=MEASURED_POSE)
+        return [
+            Run(
+                c,
+                replace(noisy, controller=c),
+                hover,
+                20.0,
+                # a new generator per run: MPC and LQR see the same noise sequence
+                sensors=SensorNoise(
+                    sigma_position_m=0.02, sigma_attitude_rad=math.radians(0.5), seed=seed
+                ),
+                metrics_options={"rmse_after_s": 2.0},
+            )
+            for c in ("mpc", "lqr")
+        ]
+    if name == "wind":
+        # the wind arrives over WIND_RISE_S, then blows steadily; turbulence of MIL-F-8785C's
+        # "light" intensity (W20 = 15 kt) on top of it in the last runs
+        steady = ConstantWind((WIND_50_KMH_MPS, 0.0, 0.0), rise_s=WIND_RISE_S)
+
+        def turbulent():
+            """Steady wind plus a fresh turbulence generator (it keeps state: one per run)."""
+            light = DrydenTurbulence(
+                WIND_50_KMH_MPS, 2.0, sigma_scale=LIGHT_W20_MPS / WIND_50_KMH_MPS, seed=seed
+            )
+            return CompositeWind(steady, light)
+
+        # holding against 50 km/h takes 41.5 deg of tilt: with a 45 deg limit the gusts win
+        wide = replace(base, tilt_max_deg=DRYDEN_WIDE_TILT_DEG)
+        runs = [
+            ("mpc", "mpc", "kalman", base, steady),
+            ("mpc_plain", "mpc", "none", base, steady),
+            ("lqr", "lqr", "kalman", base, steady),
+            ("mpc_dryden", "mpc", "kalman", base, turbulent()),
+            ("mpc_dryden_tilt55", "mpc", "kalman", wide, turbulent()),
+        ]
+        return [
+            Run(
+                label,
+                replace(config, controller=c, estimator=e),
+                hover,
+                20.0,
+                wind=wind,
+                metrics_options={"rmse_after_s": 10.0},
+            )
+            for label, c, e, config, wind in runs
+        ]
+    if name == "mismatch":
+        heavy = vehicle.scaled(mass_scale=1.2, inertia_scale=1.3)
+        step = step_trajectory(vehicle, base)
+        return [
+            *(
+                Run(
+                    f"{c}_step",
+                    replace(base, controller=c),
+                    step,
+                    5.0,
+                    plant_vehicle=heavy,
+                    ground_z_ned_m=5.0,
+                    metrics_options={"step_axes": ("x", "y", "z")},
+                )
+                for c in ("mpc", "lqr")
+            ),
+            *(
+                Run(
+                    f"{c}_helix",
+                    replace(base, controller=c),
+                    helix,
+                    3 * HELIX_PERIOD_S,
+                    plant_vehicle=heavy,
+                    metrics_options=after_first_period,
+                )
+                for c in ("mpc", "lqr")
+            ),
+        ]
+    raise ValueError(f"unknown experiment {name!r}: choose from {', '.join(NAMES)} or all")
+
+
+def fly_run(vehicle: Vehicle, run: Run, controller=None):
+    """Fly one run in process (with `controller` instead of the configured one, if given);
+    returns (log, metrics)."""
+    start = run.trajectory.start_ned if hasattr(run.trajectory, "start_ned") else np.zeros(3)
+    initial = np.zeros(12)
+    initial[:3] = start
+    for index, value in run.initial_offset:
+        initial[index] += value
+    plant = Plant(
+        run.plant_vehicle or vehicle, run.wind, state=initial, ground_z_ned_m=run.ground_z_ned_m
+    )
+    cfg = run.config
+    result = fly(
+        vehicle,
+        plant,
+        controller or cfg.build_controller(vehicle),
+        cfg.build_estimator(vehicle, initial),
+        run.trajectory,
+        run.duration_s,
+        cfg.dt_s,
+        run.sensors,
+        cfg.yaw_return_s,
+    )
+    metrics = flight_metrics(result.log, cfg.tilt_max_deg, **run.metrics_options)
+    metrics["steady_state_error_m"] = steady_state_error_m(result.log, 5.0)
+    metrics["wall_s"] = result.wall_s
+    metrics["real_time_factor"] = run.duration_s / result.wall_s
+    return result.log, metrics
+
+
+def openloop_eigenvalues(vehicle: Vehicle) -> dict:
+    """Eigenvalues of the hover model: all at the origin (twelve integrators), so unstable."""
+    a, _, _ = continuous_model(vehicle, motor_lag=False)
+    eig = np.linalg.eigvals(a)
+    return {
+        "real": [float(v) for v in eig.real],
+        "imag": [float(v) for v in eig.imag],
+        "jordan_chains": "x, v and angle, rate pairs: double integrators, t and t^3 growth",
+    }
+
+
+def run_experiment(
+    name: str,
+    out_dir: Path,
+    vehicle: Vehicle,
+    seed: int = 0,
+    controllers=("mpc", "lqr"),
+    base: ControllerConfig | None = None,
+) -> dict:
+    """Fly an experiment's runs, write its files into out_dir/name, return its metrics."""
+    base = base or ControllerConfig()
+    folder = Path(out_dir) / name
+    folder.mkdir(parents=True, exist_ok=True)
+    runs = [
+        r
+        for r in experiment_runs(name, vehicle, seed, base)
+        if r.config.controller in controllers or r.config.controller == "openloop"
+    ]
+    logs, metrics = {}, {}
+    for run in runs:
+        logs[run.label], metrics[run.label] = fly_run(vehicle, run)
+        write_csv(folder / f"{run.label}.csv", logs[run.label])
+    result = {"experiment": name, "vehicle": vehicle.name, "seed": seed, "runs": metrics}
+    if name == "openloop":
+        result["eigenvalues"] = openloop_eigenvalues(vehicle)
+        plot_openloop(logs["openloop"], folder)
+    else:
+        plot_flight(logs, folder, title=f"{name} ({vehicle.name})")
+    (folder / "metrics.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def run_all(
+    out_dir: Path, vehicle_name: str = "default", seed: int = 0, controllers=("mpc", "lqr")
+) -> dict:
+    vehicle = load_vehicle(vehicle_name)
+    return {n: run_experiment(n, out_dir, vehicle, seed, controllers) for n in NAMES}

@@ -1,0 +1,1 @@
+"""The controllers: LQR and MPC on the error from the flat reference, and their config."""

@@ -1,0 +1,83 @@
+"""What MPC and LQR share: weights, model-coordinate references, saturation, the LQR law.
+
+Both controllers command the wrench (T, τx, τy, τz) and work on the error from the flat
+reference (the paper's FMPC idea): the reference carries the exact nonlinear feed-forward
+(attitude, rates, thrust, torques that fly the trajectory, already holding against the
+estimated external force), and the hover model's error dynamics
+
+    e⁺ = A e + B δu,   e = x - x_ref,   δu = u - u_ref
+
+correct what the feed-forward misses.  With the rotor lag in the model the state carries four
+more entries, the wrench the rotors deliver, and the command reference leads the delivered one
+by the motor time constant (`model_reference`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mavquad.core.dynamics import NX
+from mavquad.core.linear import DiscreteModel
+from mavquad.core.mixer import Mixer
+
+
+@dataclass(frozen=True)
+class Weights:
+    """Diagonal cost weights on errors from the reference; position dominates, as in the paper."""
+
+    position: float = 150.0
+    attitude: float = 40.0
+    velocity: float = 15.0
+    rates: float = 0.5
+    thrust: float = 0.05
+    torque: float = 20.0
+    delivered_wrench: float = 0.0
+
+    def q_matrix(self, nx: int) -> np.ndarray:
+        diag = [self.position] * 3 + [self.attitude] * 3 + [self.velocity] * 3 + [self.rates] * 3
+        diag += [self.delivered_wrench] * (nx - NX)
+        return np.diag(diag)
+
+    def r_matrix(self) -> np.ndarray:
+        return np.diag([self.thrust, self.torque, self.torque, self.torque])
+
+
+@dataclass
+class ControlOutput:
+    """One tick's command and what it cost to find it."""
+
+    wrench: np.ndarray
+    rotor_thrusts_n: np.ndarray
+    saturated: bool
+    fallback: bool = False
+    solve_ms: float = 0.0
+    predicted_state: np.ndarray | None = None  # the model's 12-state one tick ahead
+    info: dict = field(default_factory=dict)
+
+
+def model_reference(model: DiscreteModel, tau_m_s: float, ref_state, ref_wrench, ref_wrench_rate):
+    """(x_ref (L, nx), u_ref (L, 4)): the flat reference in the controller model's coordinates.
+
+    A command is held for one period, so it leads by half a period to match the reference's
+    average over it, and by the motor time constant when the model knows the rotor lag.
+    """
+    lead_s = 0.5 * model.dt_s + (tau_m_s if model.motor_lag else 0.0)
+    u_ref = ref_wrench + lead_s * ref_wrench_rate
+    if not model.motor_lag:
+        return ref_state, u_ref
+    return np.hstack([ref_state, ref_wrench]), u_ref
+
+
+def state_error(x: np.ndarray, x_ref: np.ndarray) -> np.ndarray:
+    """x - x_ref with the yaw difference wrapped to (-π, π]."""
+    error = x - x_ref
+    error[..., 5] = (error[..., 5] + np.pi) % (2 * np.pi) - np.pi
+    return error
+
+
+def saturated_output(mixer: Mixer, wrench: np.ndarray, **kwargs) -> ControlOutput:
+    """Wrench command clipped to what the rotors can make."""
+    thrusts, saturated = mixer.saturate(wrench)
+    return ControlOutput(mixer.wrench(thrusts), thrusts, saturated, **kwargs)

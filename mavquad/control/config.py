@@ -1,0 +1,76 @@
+"""Every controller-side default in one place, and the builders that turn them into objects."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mavquad.control.common import Weights
+from mavquad.control.lqr import LQRController, OpenLoopController
+from mavquad.control.mpc import MPCController
+from mavquad.core.dynamics import hover_wrench
+from mavquad.core.linear import discrete_model
+from mavquad.core.vehicle import Vehicle
+from mavquad.estimation.kalman import MEASURED_ALL, KalmanEstimator, NoiseLevels, OpenLoopLag
+
+CONTROLLERS = ("mpc", "lqr")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """How the offboard side controls: rate, model, controller, estimator."""
+
+    controller: str = "mpc"
+    rate_hz: float = 100.0
+    horizon: int = 20
+    tilt_max_deg: float = 45.0
+    floor_altitude_m: float = 0.0
+    motor_lag_in_model: bool = True
+    weights: Weights = field(default_factory=Weights)
+    estimator: str = "kalman"  # "kalman" (offset-free) or "none" (the paper's plain MPC)
+    noise: NoiseLevels = field(default_factory=NoiseLevels)
+    measured: tuple[int, ...] = MEASURED_ALL
+    yaw_return_s: float | None = 2.0
+
+    def __post_init__(self):
+        if self.controller not in (*CONTROLLERS, "openloop"):
+            raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
+        if self.estimator not in ("kalman", "none"):
+            raise ValueError(f"estimator must be 'kalman' or 'none', got {self.estimator!r}")
+        if not self.rate_hz > 0:
+            raise ValueError(f"rate_hz must be > 0, got {self.rate_hz}")
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        if not 0 < self.tilt_max_deg < 90:
+            raise ValueError(f"tilt_max_deg must be in (0, 90), got {self.tilt_max_deg}")
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+    def build_controller(self, vehicle: Vehicle):
+        model = discrete_model(vehicle, self.dt_s, self.motor_lag_in_model)
+        if self.controller == "mpc":
+            return MPCController(
+                vehicle,
+                model,
+                self.weights,
+                self.horizon,
+                math.radians(self.tilt_max_deg),
+                self.floor_altitude_m,
+            )
+        if self.controller == "lqr":
+            return LQRController(vehicle, model, self.weights)
+        return OpenLoopController(vehicle)
+
+    def build_estimator(self, vehicle: Vehicle, initial_state: np.ndarray):
+        model = discrete_model(vehicle, self.dt_s, self.motor_lag_in_model)
+        if self.estimator == "none":
+            estimator = OpenLoopLag(vehicle, model, initial_state, hover_wrench(vehicle))
+        else:
+            estimator = KalmanEstimator(
+                vehicle, model, self.noise, self.measured, initial_state, hover_wrench(vehicle)
+            )
+        return estimator

@@ -1,0 +1,158 @@
+"""State estimation for the controllers: a Kalman filter with an external-force state, or none.
+
+The filter carries the external NED force d as a random-walk state (ETH mav_control_rw's
+offset-free design): whatever the model misses, wind drag, a wrong mass, shows up in d, and the
+flat reference is recomputed to hold against it.  It predicts with the nonlinear model
+(`mavquad.core.dynamics.derivative`, RK4 over one control period) and corrects with the steady-state
+Kalman gain of the hover model, so a tick costs one short integration and one small product.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
+
+from mavquad.core.dynamics import NX, derivative
+from mavquad.core.linear import DiscreteModel
+from mavquad.core.vehicle import Vehicle
+
+MEASURED_ALL = tuple(range(NX))
+MEASURED_POSE = (0, 1, 2, 3, 4, 5)
+
+
+@dataclass(frozen=True)
+class NoiseLevels:
+    """Standard deviations the filter assumes for each measured group (floored to stay proper)."""
+
+    position_m: float = 0.005
+    attitude_rad: float = math.radians(0.2)
+    velocity_mps: float = 0.02
+    rate_radps: float = 0.02
+    force_walk_n_per_sqrt_s: float = 4.0
+
+    def measurement_sigmas(self) -> np.ndarray:
+        return np.repeat(
+            [self.position_m, self.attitude_rad, self.velocity_mps, self.rate_radps], 3
+        ).clip(min=1e-4)
+
+
+def _rk4(x, wrench, force, dt, mass, inertia):
+    k1 = np.array(derivative(x, wrench, force, mass, inertia))
+    k2 = np.array(derivative(x + 0.5 * dt * k1, wrench, force, mass, inertia))
+    k3 = np.array(derivative(x + 0.5 * dt * k2, wrench, force, mass, inertia))
+    k4 = np.array(derivative(x + dt * k3, wrench, force, mass, inertia))
+    return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+class _Propagator:
+    """One control period of the nonlinear model, with the rotor lag when the model has it."""
+
+    def __init__(self, vehicle: Vehicle, model: DiscreteModel, initial_wrench):
+        self.model = model
+        self.mass_kg = vehicle.mass_kg
+        self.inertia = vehicle.inertia_kg_m2
+        self._lag = slice(NX, model.nx)
+        self._initial_wrench = initial_wrench
+
+    def _start_at(self, x: np.ndarray, state: np.ndarray) -> None:
+        """x (the model state) at a measured state, the rotors delivering the initial wrench."""
+        x[:NX] = state
+        if self.model.motor_lag:
+            x[self._lag] = self._initial_wrench
+
+    def predict(self, x: np.ndarray, force_ned: np.ndarray, wrench_command) -> np.ndarray:
+        """The model state one period on under a held command and a constant force."""
+        model, lag = self.model, self._lag
+        x = x.copy()
+        if model.motor_lag:
+            delivered = x[lag].copy()
+            x[lag] = model.a[lag, lag] @ delivered + model.b[lag] @ wrench_command
+            delivered = 0.5 * (delivered + x[lag])
+        else:
+            delivered = wrench_command
+        x[:NX] = _rk4(x[:NX], delivered, force_ned, model.dt_s, self.mass_kg, self.inertia)
+        return x
+
+
+class OpenLoopLag(_Propagator):
+    """No estimation: the measurement is the state, d = 0; rotor-lag states run open loop."""
+
+    def __init__(self, vehicle: Vehicle, model: DiscreteModel, initial_state, initial_wrench):
+        super().__init__(vehicle, model, initial_wrench)
+        self.x = np.zeros(model.nx)
+        self.force_ned = np.zeros(3)
+        self.reset(initial_state)
+
+    def reset(self, state: np.ndarray) -> None:
+        """Start again at a measured state, the rotors at the initial wrench."""
+        self._start_at(self.x, state)
+
+    def estimate(self):
+        """(state, force) as they stand."""
+        return self.x, self.force_ned
+
+    def update(self, measurement: np.ndarray | None, wrench_command: np.ndarray):
+        """(state estimate, force estimate) after a measurement (None: none arrived this tick,
+        keep the last), given last tick's command."""
+        if self.model.motor_lag:
+            lag = self._lag
+            self.x[lag] = self.model.a[lag, lag] @ self.x[lag] + self.model.b[lag] @ wrench_command
+        if measurement is not None:
+            self.x[:NX] = measurement
+        return self.x, self.force_ned
+
+
+class KalmanEstimator(_Propagator):
+    """Constant-gain extended Kalman filter over (model state, external NED force)."""
+
+    def __init__(
+        self,
+        vehicle: Vehicle,
+        model: DiscreteModel,
+        noise: NoiseLevels = NoiseLevels(),
+        measured=MEASURED_ALL,
+        initial_state=None,
+        initial_wrench=None,
+    ):
+        super().__init__(vehicle, model, initial_wrench)
+        nx = model.nx
+        n = nx + 3
+        self.nx = nx
+        f = np.block([[model.a, model.e], [np.zeros((3, nx)), np.eye(3)]])
+        self.measured = np.array(measured)
+        self.c = np.eye(n)[self.measured]
+        self.yaw_row = int(np.flatnonzero(self.measured == 5)[0]) if 5 in measured else None
+        sigmas = noise.measurement_sigmas()[self.measured]
+        process = np.zeros(n)
+        process[:NX] = 1e-6  # model error per step, kept small: d is where it should go
+        process[NX:nx] = 1e-4
+        process[nx:] = noise.force_walk_n_per_sqrt_s**2 * model.dt_s
+        p = solve_discrete_are(f.T, self.c.T, np.diag(process), np.diag(sigmas**2))
+        self.gain = p @ self.c.T @ np.linalg.inv(self.c @ p @ self.c.T + np.diag(sigmas**2))
+        self.z = np.zeros(n)
+        self.reset(np.zeros(NX) if initial_state is None else initial_state)
+
+    def reset(self, state: np.ndarray) -> None:
+        """Start again at a measured state: the rotors at the initial wrench, no force."""
+        self.z[:] = 0.0
+        self._start_at(self.z, state)
+
+    def estimate(self):
+        """(x̂, d̂) as they stand."""
+        return self.z[: self.nx], self.z[self.nx :]
+
+    def update(self, measurement: np.ndarray | None, wrench_command: np.ndarray):
+        """Predict over one period with last tick's command, correct with this measurement
+        (None: none arrived this tick, predict only); returns (x̂, d̂)."""
+        nx = self.nx
+        z = np.concatenate([self.predict(self.z[:nx], self.z[nx:], wrench_command), self.z[nx:]])
+        if measurement is not None:
+            innovation = measurement[self.measured] - self.c @ z
+            if self.yaw_row is not None:
+                innovation[self.yaw_row] = (innovation[self.yaw_row] + np.pi) % (2 * np.pi) - np.pi
+            z = z + self.gain @ innovation
+        self.z = z
+        return z[:nx], z[nx:]

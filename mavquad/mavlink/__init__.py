@@ -1,0 +1,1 @@
+"""MAVLink: the link and its transports, signing, commands, and what we receive of a vehicle."""

@@ -1,0 +1,1 @@
+"""Flying a MAVLink vehicle: the supervisor (handshake, failsafes), the loops, outputs, logs."""

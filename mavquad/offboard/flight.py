@@ -1,0 +1,458 @@
+"""`mavquad fly`: fly a MAVLink vehicle offboard with the MPC or LQR controller.
+
+The flow: wait for an autopilot HEARTBEAT (component 1) -> pick the output its autopilot type
+takes (`mavquad.offboard.outputs`: which message, which offboard mode, ArduPilot's GUIDED_NOGPS
+thrust
+semantics) -> ask for ATTITUDE and LOCAL_POSITION_NED at the loop rate -> take the first sample
+as home -> start the control loop holding home (`mavquad.offboard.loop`) -> after 1 s of
+setpoints switch to the offboard mode (retrying with backoff) and arm, in the order the
+autopilot wants -> fly the mission (take-off, the named pattern, landing, all relative to
+home) -> detect touchdown -> disarm.
+Our own HEARTBEAT (onboard controller, component 191) goes out at 1 Hz all along, and so does
+a TIMESYNC request: the lowest of the last five round trips is the delay the control loop
+compensates (its estimate runs at the sample's time and is predicted over the whole round
+trip, the sample's way here plus the setpoint's way back; `--telemetry-delay-ms` overrides it,
+0 while the vehicle never answers; lockstep compensates nothing).  `--signing-key FILE` signs
+all we send and drops unsigned or badly signed packets (the link counts them); the key is
+never printed or logged.
+
+Faults in flight: a vehicle that fails safe (still armed, out of our mode) after a telemetry
+loss is taken back once telemetry returns: generic resumes EXTERNAL on our setpoints by itself,
+PX4 / ArduPilot get the mode request again (summary.json "retakes_s").  Out of our mode without
+a preceding loss means someone else took control: exit 1.  A vehicle whose time_boot_ms goes
+back by more than a second restarted: that flight is over (its logs are written), the link is
+opened again and the whole handshake runs again, and the mission is flown from the start,
+logged in --log DIR/restart-N (at most --max-restarts times; then exit 1).  The vehicle's
+state is judged on fresh telemetry only.
+
+SIGINT / SIGTERM: land from where the vehicle is, disarm, write the logs, exit 0; a second
+signal disarms at once (forced).  Before arming a signal just ends the program.
+
+Logs in --log DIR: flight.tlog (both directions), flight.csv (`FLIGHT_COLUMNS`, flushed every
+0.5 s), metrics.json (`mavquad report`) and summary.json (loop, latency and step statistics).
+Exit status: 0 flown (or interrupted and landed), 1 the vehicle refused or was lost, 2 bad
+input or no vehicle.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import signal
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from mavquad.control.config import ControllerConfig
+from mavquad.heap import freeze_heap
+from mavquad.mavlink.commands import command_long, result_name
+from mavquad.mavlink.link import MavLink
+from mavquad.mavlink.telemetry import AUTOPILOT_COMPONENT, ONBOARD_COMPONENT, Telemetry
+from mavquad.offboard.loop import FLIGHT_COLUMNS, ControlLoop, warn
+from mavquad.offboard.outputs import Autopilot, autopilot_for, make_output
+from mavquad.offboard.recorder import CsvRecorder
+from mavquad.planning.trajectories import (
+    LANDING_BELOW_M,
+    Sequence,
+    landing_segment,
+    mission,
+)
+
+EXIT_REFUSED, EXIT_USAGE = 1, 2
+PRESTREAM_S = 1.0  # setpoints stream this long before mode switch and arming (PX4: > 2 Hz, ~1 s)
+MODE_TIMEOUT_S = 5.0
+ARM_TIMEOUT_S = 3.5  # 8 tries (0.25 s, then every 0.5 s): on a link losing 20 % each way
+# one try in three goes unanswered, and all eight about once in 3000
+STREAM_ACK_TIMEOUT_S = 1.0  # SET_MESSAGE_INTERVAL is only a request: no ACK is not an error
+PARAM_TIMEOUT_S = 1.0  # for the parameters asked for; those untold take their defaults
+LANDED_TIMEOUT_S = 5.0  # after the landing reference ends, disarm even without touchdown
+EXTENDED_SYS_STATE_HZ = 5.0
+SUPERVISOR_PERIOD_S = 0.05
+TIMESYNC_PERIOD_S = 1.0
+
+FORCE_DISARM = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in the air
+
+
+class FlightError(Exception):
+    """A flight that cannot go on; `code` is the exit status."""
+
+    def __init__(self, message: str, code: int = EXIT_REFUSED):
+        super().__init__(message)
+        self.code = code
+
+
+class Interrupted(Exception):
+    """A signal arrived before take-off."""
+
+
+class Flight:
+    """One `mavquad fly`: the supervisor around the control loop."""
+
+    def __init__(
+        self,
+        args,
+        vehicle,
+        config: ControllerConfig,
+        pattern,
+        log_dir: Path,
+        signing_key: bytes | None = None,
+        after_restart: bool = False,
+    ):
+        self.args, self.vehicle, self.config, self.pattern = args, vehicle, config, pattern
+        self.log_dir, self._signing_key = log_dir, signing_key
+        self.after_restart = after_restart  # the vehicle restarted: it must have booted anew
+        self.telemetry = Telemetry(args.target_system)
+        self.link: MavLink | None = None
+        self.loop: ControlLoop | None = None
+        self.recorder: CsvRecorder | None = None
+        self.autopilot: Autopilot | None = None
+        self.output_name = args.output
+        self.home = np.zeros(3)
+        self.mission: Sequence | None = None
+        self.signals = 0
+        self.retakes_s: list[float] = []  # from a failsafe noticed to our mode again
+        self.vehicle_restarted = False  # its time_boot_ms went back in flight
+        self._signalled = asyncio.Event()
+        self._tasks: list[asyncio.Task] = []
+        self._loop_task: asyncio.Task | None = None
+
+    async def run(self) -> int:
+        """Fly; returns the exit status after printing why on stderr if not 0."""
+        tlog = self.log_dir / "flight.tlog"
+        tlog.unlink(missing_ok=True)
+        self.link = await MavLink.open(
+            self.args.connect,
+            self.args.target_system,
+            ONBOARD_COMPONENT,
+            tlog_path=tlog,
+            signing_key=self._signing_key,
+        )
+        self.link.on_message(self.telemetry.handle)
+        self.telemetry.on_text = lambda text: warn(f"vehicle: {text}")
+        running = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            running.add_signal_handler(sig, self._on_signal)
+        try:
+            self._tasks.append(asyncio.create_task(self._heartbeats()))
+            self._tasks.append(asyncio.create_task(self._timesync()))
+            await self._prepare()
+            await self._take_off()
+            return await self._fly()
+        except Interrupted:
+            warn("interrupted before take-off")
+            return 0
+        except FlightError as exc:
+            warn(f"error: {exc}")
+            return exc.code
+        finally:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                running.remove_signal_handler(sig)
+            await self._close()
+
+    def _on_signal(self) -> None:
+        self.signals += 1
+        self._signalled.set()
+        if self.signals == 1 and self.loop is not None and self.loop.flying:
+            warn("signal: landing (signal again to disarm at once)")
+
+    async def _heartbeats(self) -> None:
+        msg = self.link.mav.heartbeat_encode(
+            mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
+            mavlink2.MAV_AUTOPILOT_INVALID,
+            0,
+            0,
+            mavlink2.MAV_STATE_ACTIVE,
+        )
+        while True:
+            self.link.send(msg)
+            await asyncio.sleep(1.0)
+
+    async def _timesync(self) -> None:
+        """Time the link's round trip once a second; hand the delay to compensate to the loop."""
+        override_ms = self.args.telemetry_delay_ms
+        while True:
+            self.link.send(self.telemetry.timesync_request(self.link.mav))
+            if self.loop is not None:
+                measured = self.telemetry.round_trip_s or 0.0
+                self.loop.delay_s = measured if override_ms is None else override_ms / 1e3
+            await asyncio.sleep(TIMESYNC_PERIOD_S)
+
+    async def _before_take_off(self, awaitable):
+        """Await awaitable unless a signal arrives first (then Interrupted)."""
+        task = asyncio.ensure_future(awaitable)
+        signalled = asyncio.ensure_future(self._signalled.wait())
+        await asyncio.wait({task, signalled}, return_when=asyncio.FIRST_COMPLETED)
+        signalled.cancel()
+        if not task.done():
+            task.cancel()
+            raise Interrupted
+        return task.result()
+
+    async def _prepare(self) -> None:
+        """Find the vehicle, start its telemetry and the control loop, holding where it is."""
+        args = self.args
+        heartbeat = await self._before_take_off(
+            self.telemetry.wait_heartbeat(args.heartbeat_timeout_s)
+        )
+        if heartbeat is None:
+            raise FlightError(
+                f"no heartbeat from a vehicle on {args.connect} within "
+                f"{args.heartbeat_timeout_s:g} s",
+                EXIT_USAGE,
+            )
+        if self.after_restart and self.telemetry.armed:
+            raise FlightError(
+                "the vehicle is armed: a restarted one boots disarmed, so this is not a restart;"
+                " not taking it over"
+            )
+        try:
+            self.autopilot = autopilot_for(heartbeat.autopilot)
+        except ValueError as exc:
+            raise FlightError(str(exc), EXIT_USAGE) from None
+        if self.output_name == "auto":
+            self.output_name = self.autopilot.output
+        streams = [(mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 1e6 / EXTENDED_SYS_STATE_HZ)]
+        if not args.lockstep:  # in lockstep the vehicle sends both on every tick by itself
+            interval_us = 1e6 / self.config.rate_hz
+            streams += [
+                (mavlink2.MAVLINK_MSG_ID_ATTITUDE, interval_us),
+                (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, interval_us),
+            ]
+        for message_id, interval in streams:
+            result = await self._before_take_off(
+                self._command(
+                    mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+                    (message_id, interval),
+                    STREAM_ACK_TIMEOUT_S,
+                )
+            )
+            if result != mavlink2.MAV_RESULT_ACCEPTED:
+                name = mavlink2.mavlink_map[message_id].msgname
+                warn(f"the vehicle did not accept streaming {name}: {result_name(result)}")
+        first = await self._before_take_off(self.telemetry.wait_sample(args.heartbeat_timeout_s))
+        if first is None:
+            raise FlightError(
+                f"no ATTITUDE and LOCAL_POSITION_NED from the vehicle within "
+                f"{args.heartbeat_timeout_s:g} s"
+            )
+        self.home = first.state[:3].copy()
+        # the MPC's floor sits as deep as the landing goes, so it never holds the vehicle off
+        # the ground it lands on
+        self.config = config = replace(
+            self.config, floor_altitude_m=-(self.home[2] + LANDING_BELOW_M)
+        )
+        self.mission = mission(self.pattern, self.home, first.state[5], args.takeoff_altitude_m)
+        attitude_p = args.attitude_p
+        if self.output_name == "attitude" and attitude_p is None:
+            attitude_p = await self._before_take_off(self._read_attitude_p())
+        output = make_output(
+            self.output_name, self.link, self.vehicle, args.target_system, attitude_p
+        )
+        self.recorder = CsvRecorder(self.log_dir / "flight.csv", FLIGHT_COLUMNS)
+        self.loop = ControlLoop(
+            self.telemetry,
+            output,
+            self.vehicle,
+            config,
+            config.build_controller(self.vehicle),
+            self.mission,
+            args.lockstep,
+            self.recorder,
+        )
+        freeze_heap()
+        self._loop_task = asyncio.create_task(self.loop.run())
+        self._tasks.append(self._loop_task)
+
+    async def _read_attitude_p(self) -> tuple[float, float, float]:
+        """The autopilot's attitude P gains from its parameters, defaults for those untold."""
+        defaults = self.autopilot.attitude_p
+        for name in defaults:
+            self.link.send(
+                self.link.mav.param_request_read_encode(
+                    self.args.target_system, AUTOPILOT_COMPONENT, name.encode(), -1
+                )
+            )
+        told = await self.telemetry.wait_parameters(tuple(defaults), PARAM_TIMEOUT_S)
+        gains = {name: told.get(name, default) for name, default in defaults.items()}
+        untold = [name for name in defaults if name not in told]
+        text = ", ".join(f"{name} {value:g}" for name, value in gains.items())
+        warn(f"attitude P gains {text}" + (f" ({', '.join(untold)}: default)" if untold else ""))
+        return tuple(gains.values())
+
+    async def _take_off(self) -> None:
+        """Stream setpoints for PRESTREAM_S, switch to the offboard mode and arm (in the order
+        the autopilot wants), start the plan.  A signal meanwhile lands once airborne."""
+        ticks = math.ceil(PRESTREAM_S * self.config.rate_hz)
+        await self._before_take_off(self._until(lambda: self.loop.sent >= ticks))
+        if not self.autopilot.arm_first:
+            await self._set_mode()
+        await self._arm()
+        if self.autopilot.arm_first:
+            try:
+                await self._set_mode()
+            except FlightError:
+                with contextlib.suppress(FlightError):
+                    await self._disarm(force=False)  # still on the ground
+                raise
+        self.loop.start()
+
+    async def _arm(self) -> None:
+        result = await self._command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1,), ARM_TIMEOUT_S)
+        if result is None and self.telemetry.armed:
+            warn("no answer to arming, but the HEARTBEAT shows the vehicle armed")
+            return
+        if result is None:
+            raise FlightError(f"no answer to arming within {ARM_TIMEOUT_S:g} s")
+        if result != mavlink2.MAV_RESULT_ACCEPTED:
+            raise FlightError(f"arming denied: {result_name(result)}")
+
+    async def _set_mode(self) -> None:
+        """Switch to the autopilot's offboard mode, retrying with backoff until it is accepted."""
+        ap = self.autopilot
+        deadline = time.monotonic() + MODE_TIMEOUT_S
+        pause_s = 0.25
+        result = None
+        while (left := deadline - time.monotonic()) > 0:
+            result = await self._command(
+                mavlink2.MAV_CMD_DO_SET_MODE,
+                (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *ap.mode_params),
+                left,
+            )
+            if result == mavlink2.MAV_RESULT_ACCEPTED:
+                return
+            await asyncio.sleep(min(pause_s, max(0.0, deadline - time.monotonic())))
+            pause_s *= 2
+        if result is None:
+            raise FlightError(
+                f"no answer to the switch to {ap.mode_name} within {MODE_TIMEOUT_S:g} s"
+            )
+        raise FlightError(f"switch to {ap.mode_name} refused: {result_name(result)}")
+
+    async def _fly(self) -> int:
+        """Fly the plan until touchdown (or a signal's landing), then disarm."""
+        loop, telemetry = self.loop, self.telemetry
+        lost_s = self.args.heartbeat_timeout_s
+        landing_now = False
+        seen_in_mode = False  # a HEARTBEAT showed the vehicle armed in our mode
+        confirmed_s = -math.inf  # when the latest such HEARTBEAT arrived
+        while True:
+            await self._supervise()
+            if self.signals >= 2:
+                warn("second signal: disarming now")
+                await self._disarm(force=True)
+                return 0
+            if self.signals == 1 and not landing_now:
+                here, heading = loop.position, telemetry.sample.state[5]
+                landing = landing_segment(here, self.home[2])
+                loop.replan(Sequence(here, [landing], heading))
+                landing_now = True
+            if time.monotonic() - telemetry.sample.arrival_s > lost_s:
+                raise FlightError(f"no telemetry for {lost_s:g} s: the vehicle is lost")
+            if telemetry.stale(time.monotonic()):
+                continue  # judge the vehicle's state on fresh telemetry, not on a gap
+            if telemetry.restarts:
+                self.vehicle_restarted = True
+                raise FlightError("the vehicle restarted (its time_boot_ms went back)")
+            in_mode = self._in_mode()
+            if seen_in_mode and not in_mode:
+                if not telemetry.armed and self._landing_at_ground():
+                    warn("the vehicle disarmed itself at touchdown")
+                    return 0
+                # armed and not seen in our mode since telemetry came back: a failsafe of ours
+                recovered_s = loop.recovered_s
+                if not (telemetry.armed and recovered_s is not None and confirmed_s < recovered_s):
+                    raise FlightError(
+                        f"the vehicle left {self.autopilot.mode_name} or disarmed: it has control"
+                    )
+                await self._retake()
+                continue
+            if in_mode:
+                seen_in_mode, confirmed_s = True, telemetry.heartbeat_s
+            if self._landing_at_ground() and self._touched_down():
+                break
+        await self._disarm(force=False, patience_s=LANDED_TIMEOUT_S)
+        return 0
+
+    def _in_mode(self) -> bool:
+        """The latest HEARTBEAT shows the vehicle armed in our offboard mode."""
+        telemetry = self.telemetry
+        return telemetry.armed and telemetry.heartbeat.custom_mode == self.autopilot.custom_mode
+
+    async def _retake(self) -> None:
+        """After a link loss the vehicle failed safe (still armed): once telemetry is back, switch
+        to the offboard mode again (generic resumes EXTERNAL on our setpoints by itself; PX4 and
+        ArduPilot need the request) and note how long that took."""
+        noticed = time.monotonic()
+        warn(f"the vehicle left {self.autopilot.mode_name} during a link loss: taking it back")
+        await self._until(lambda: not self.telemetry.stale(time.monotonic()))
+        await self._set_mode()
+        try:
+            async with asyncio.timeout(MODE_TIMEOUT_S):
+                await self._until(self._in_mode)
+        except TimeoutError:
+            raise FlightError(
+                f"{self.autopilot.mode_name} accepted but not shown within {MODE_TIMEOUT_S:g} s"
+            ) from None
+        self.retakes_s.append(time.monotonic() - noticed)
+        warn(f"back in {self.autopilot.mode_name} after {self.retakes_s[-1]:.2f} s")
+
+    def _landing_at_ground(self) -> bool:
+        """The plan is landing and its reference has reached the ground."""
+        loop = self.loop
+        start_s, _ = loop.plan.trajectory.span_s("landing")
+        return loop.plan_time_s >= start_s and loop.ref_state[2] >= self.home[2]
+
+    def _touched_down(self) -> bool:
+        """Landed (as the vehicle or its telemetry says), or out of time for it."""
+        if self.telemetry.on_ground(self.home[2]):
+            return True
+        _, end_s = self.loop.plan.trajectory.span_s("landing")
+        if self.loop.plan_time_s > end_s + LANDED_TIMEOUT_S:
+            warn(f"no touchdown {LANDED_TIMEOUT_S:g} s after the landing: disarming anyway")
+            return True
+        return False
+
+    async def _disarm(self, force: bool, patience_s: float = 0.0) -> None:
+        """Disarm; a refusal is asked again for patience_s (its land detector may lag ours)."""
+        params = (0, FORCE_DISARM) if force else (0,)
+        deadline = time.monotonic() + patience_s
+        while True:
+            result = await self._command(
+                mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, params, ARM_TIMEOUT_S
+            )
+            if result == mavlink2.MAV_RESULT_ACCEPTED:
+                return
+            if result is None and not self.telemetry.armed:
+                warn("no answer to disarming, but the HEARTBEAT shows the vehicle disarmed")
+                return
+            if time.monotonic() >= deadline:
+                raise FlightError(f"disarm refused: {result_name(result)}: the vehicle is armed")
+            await self._supervise()
+
+    async def _command(self, command: int, params, timeout_s: float) -> int | None:
+        return await command_long(self.link, self.telemetry, command, params, timeout_s)
+
+    async def _supervise(self) -> None:
+        """Wait one supervisor period; raise what the control loop died of, if it did."""
+        await asyncio.sleep(SUPERVISOR_PERIOD_S)
+        if self._loop_task.done():
+            self._loop_task.result()
+            raise FlightError("the control loop stopped")
+
+    async def _until(self, condition) -> None:
+        while not condition():
+            await self._supervise()
+
+    async def _close(self) -> None:
+        if self.loop is not None:
+            self.loop.stop()
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        if self.recorder is not None:
+            self.recorder.close()
+        await self.link.close()

@@ -1,0 +1,345 @@
+"""The offboard control loop: each tick estimates, looks up the reference, solves and sends.
+
+The order of operations is `mavquad.sim.runner.fly`'s; what differs is where time comes from.
+Real time: tick k is due at t0 + k / rate on time.monotonic(), so the loop never drifts; t0
+follows the telemetry's phase (a first-order phase lock, by a fraction of a millisecond a tick)
+so that samples arrive when ticks are due.  A tick runs the moment its sample arrives (so a
+setpoint answers a sample one solve old, not up to a period), or a little after it was due if
+none came.  A tick that runs a period past its window's end skips the ticks it missed (the
+estimator predicts through them) and counts them as missed deadlines; so does a tick whose setpoint
+leaves after the next tick was due.  Lockstep (PROTOCOL.md): one tick per telemetry sample, at
+the vehicle's time, which the setpoint echoes.
+
+Until `start` the loop holds the plan's first sample (at rest where the vehicle is) and logs
+nothing; `start` re-initializes the estimator at the latest measurement and starts the plan's
+clock.  While telemetry is stale the output's safe command goes out instead; when samples
+return the estimator is re-initialized at the first of them.
+
+Delay compensation: each sample is placed at the tick it was taken at (lockstep: its
+time_boot_ms; real time: its time_boot_ms on our clock, `Telemetry.fastest_arrival_s`, less half
+the round trip `delay_s`, the link taken as symmetric), however late it came in; the estimator
+(wrapped in `mavquad.estimation.delay.DelayCompensator`) runs at that tick, and its estimate is
+predicted with the commands sent since to the tick this tick's setpoint acts at,
+`uplink_ticks` (half the round trip) ahead.  The reference is looked up at that tick too, or
+the vehicle would fly the plan that much late.  The supervisor sets `delay_s` (TIMESYNC or an
+override); in lockstep it is 0, the vehicle waits for the setpoint.  The log pairs each sample
+with the reference at the tick it was taken at, so a delay does not show up as an error.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import signal
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from mavquad.analysis.flightlog import LOG_COLUMNS
+from mavquad.control.common import ControlOutput
+from mavquad.control.config import ControllerConfig
+from mavquad.core.dynamics import hover_wrench
+from mavquad.core.mixer import Mixer
+from mavquad.core.vehicle import Vehicle
+from mavquad.estimation.delay import DelayCompensator
+from mavquad.mavlink.telemetry import STALE_S, Sample, Telemetry
+from mavquad.offboard.outputs import Output
+from mavquad.offboard.recorder import CsvRecorder
+from mavquad.planning.flatness import Reference, flat_reference
+
+# appended to LOG_COLUMNS: how late the tick started (real time: against its phase-locked time,
+# negative when its sample came early; lockstep: after its sample arrived); the
+# CPU time it took to send its setpoint (not wall time, so the host's stalls do not count);
+# time from the telemetry sample's arrival to that setpoint (NaN on ticks without a new
+# sample); 1 on ticks that sent the safe command
+LOG_EXTRA = ("tick_late_ms", "work_ms", "latency_ms", "safe")
+FLIGHT_COLUMNS = LOG_COLUMNS + LOG_EXTRA
+OPEN_EARLY = 0.5  # real time: a tick takes samples from this share of a period before it is due
+WAIT_LATE = 0.3  # and waits for one until this share after; then it runs on the last
+PHASE_GAIN = 0.05  # share of the phase error corrected per tick (a ~20-tick time constant)
+
+
+def warn(text: str) -> None:
+    print(f"mavquad: {text}", file=sys.stderr, flush=True)
+
+
+@dataclass
+class Plan:
+    """A trajectory, its flat reference on the loop's grid, and the tick its clock starts at."""
+
+    trajectory: object
+    reference: Reference
+    start_tick: int | None = None  # None: not started, hold the first sample
+
+    def index(self, k: int) -> int:
+        return 0 if self.start_tick is None else max(0, k - self.start_tick)
+
+
+@dataclass
+class LoopStats:
+    """Counters over the ticks since `start` (the flight's ticks)."""
+
+    ticks: int = 0
+    missed_deadlines: int = 0  # skipped ticks and setpoints sent after the next tick was due
+    safe_ticks: int = 0
+    stale_episodes: int = 0
+    started_s: float | None = None  # time.monotonic() of `start`
+    ended_s: float | None = None
+
+
+class ControlLoop:
+    """Runs the controller against the vehicle until `stop`; `start`/`replan` steer it."""
+
+    def __init__(
+        self,
+        telemetry: Telemetry,
+        output: Output,
+        vehicle: Vehicle,
+        config: ControllerConfig,
+        controller,
+        trajectory,
+        lockstep: bool = False,
+        recorder: CsvRecorder | None = None,
+    ):
+        self.telemetry, self.output, self.vehicle, self.config = telemetry, output, vehicle, config
+        self.controller, self.lockstep, self.recorder = controller, lockstep, recorder
+        self.period_s = config.dt_s
+        self.window = controller.horizon + 1  # reference samples per tick
+        self.hover = hover_wrench(vehicle)
+        self.hover_share = Mixer.for_vehicle(vehicle).rotor_thrusts(self.hover) / (
+            vehicle.motor_thrust_max_n
+        )
+        self.stats = LoopStats()
+        self.plan = self._plan(trajectory)
+        self.ref_state = self.plan.reference.state[0]
+        self.sent = 0  # setpoints sent, before and after `start`
+        self.delay_s = 0.0  # round-trip delay to compensate (real time), set by the supervisor
+        self._t0 = time.monotonic()  # real time: when tick 0 was due (phase-locked)
+        self._boot0_ms = telemetry.sample.time_boot_ms  # lockstep: the vehicle's time at tick 0
+        self.estimator = DelayCompensator(
+            config.build_estimator(vehicle, telemetry.sample.state),
+            self._taken_at(telemetry.sample),
+            self.hover,
+            math.ceil(STALE_S / self.period_s),  # staler than that is not flown on
+        )
+        self._force = np.zeros(3)
+        self._k = -1
+        self._first_tick = 0  # of the flight, set by `start`
+        self._seq = 0
+        self._sample_k = -1  # the tick the latest sample was taken at
+        self._stale_since: float | None = None
+        self.recovered_s: float | None = None  # arrival of the first sample after a stale episode
+        self._stopped = False
+
+    # --- steering, from the supervisor ------------------------------------------------------
+
+    def start(self) -> None:
+        """Start the plan's clock at the next tick, from a fresh estimate of the latest sample."""
+        self._restart_estimator(self.telemetry.sample)
+        self.plan.start_tick = self._first_tick = self._k + 1
+        self.stats.started_s = time.monotonic()
+
+    def replan(self, trajectory) -> None:
+        """Fly trajectory from the next tick on (its t = 0), e.g. a landing from here."""
+        plan = self._plan(trajectory)
+        plan.start_tick = self._k + 1
+        self.plan = plan
+
+    def stop(self) -> None:
+        self._stopped = True
+        if self.stats.started_s is not None and self.stats.ended_s is None:
+            self.stats.ended_s = time.monotonic()
+
+    @property
+    def delay_ticks(self) -> int:
+        """The compensated round trip in control periods (0 in lockstep)."""
+        return 0 if self.lockstep else round(self.delay_s / self.period_s)
+
+    @property
+    def uplink_ticks(self) -> int:
+        """Periods a setpoint travels before it acts: half the compensated round trip."""
+        return self.delay_ticks // 2
+
+    @property
+    def flying(self) -> bool:
+        return self.stats.started_s is not None
+
+    @property
+    def plan_time_s(self) -> float:
+        """Time on the current plan's clock (0 before it starts)."""
+        return self.plan.index(self._k) * self.period_s
+
+    @property
+    def flight_time_s(self) -> float:
+        """Time since `start`, on the loop's clock (the vehicle's, in lockstep)."""
+        return (self._k - self._first_tick) * self.period_s
+
+    @property
+    def position(self) -> np.ndarray:
+        """The latest measured NED position."""
+        return self.telemetry.sample.state[:3]
+
+    def _restart_estimator(self, sample: Sample) -> None:
+        """Start the estimate at sample, which counts as used (not fused again)."""
+        self.estimator.restart(sample.state, min(self._taken_at(sample), self._k))
+        self._seq = sample.seq
+
+    def _boot_ticks(self, sample: Sample) -> float:
+        """Lockstep: periods of the vehicle's time since tick 0 (a whole number if in step)."""
+        return (sample.time_boot_ms - self._boot0_ms) / (self.period_s * 1e3)
+
+    def _taken_at(self, sample: Sample) -> int:
+        """The tick sample was taken at (see the module docstring)."""
+        if self.lockstep:
+            return round(self._boot_ticks(sample))
+        taken_s = self.telemetry.fastest_arrival_s(sample) - self.delay_s / 2
+        return round((taken_s - self._t0) / self.period_s)
+
+    def _plan(self, trajectory) -> Plan:
+        ticks = math.ceil(trajectory.duration_s / self.period_s) + self.window + 1
+        grid = np.arange(ticks) * self.period_s
+        return Plan(
+            trajectory, flat_reference(self.vehicle, trajectory, grid, self.config.yaw_return_s)
+        )
+
+    # --- the loop ---------------------------------------------------------------------------
+
+    async def run(self) -> None:
+        """Tick until `stop`: on the loop's own clock, or on the vehicle's in lockstep."""
+        if self.lockstep:
+            await self._run_lockstep()
+        else:
+            await self._run_realtime()
+
+    async def _run_realtime(self) -> None:
+        """Tick k answers the first sample to come in its window, due - OPEN_EARLY to due +
+        WAIT_LATE periods, the moment it comes; without one it runs at the window's end.  due
+        follows the samples' arrival (a phase lock), so a setpoint leaves one solve after the
+        sample it answers."""
+        period, telemetry = self.period_s, self.telemetry
+        early_s, late_s = OPEN_EARLY * period, WAIT_LATE * period
+        k = max(0, math.ceil((time.monotonic() - self._t0) / period))
+        while not self._stopped:
+            due = self._t0 + k * period
+            opens_s = due - early_s
+            await asyncio.sleep(max(0.0, opens_s - time.monotonic()))
+            # one that came before the window is the last tick's, answered or just missed: this
+            # tick waits for its own, or a missed sample would hold every later tick a period
+            if telemetry.sample.arrival_s < opens_s:
+                await telemetry.wait_sample(max(0.0, due + late_s - time.monotonic()))
+            if self._stopped:
+                return
+            now = time.monotonic()
+            behind = int((now - self._t0) / period - WAIT_LATE) - k
+            if behind > 0:  # ticks never run (the vehicle held the last setpoint)
+                if self.flying:
+                    self.stats.missed_deadlines += behind
+                k += behind
+                due = self._t0 + k * period
+            self._k = k
+            self._tick(now, now - due, round(k * period * 1e6))
+            if self.flying and time.monotonic() > due + period:
+                self.stats.missed_deadlines += 1
+            k += 1
+            if not telemetry.stale(now):  # follow the telemetry's phase (modulo one period)
+                error_s = (telemetry.sample.arrival_s - due + period / 2) % period - period / 2
+                self._t0 += PHASE_GAIN * error_s
+
+    async def _run_lockstep(self) -> None:
+        period_ms = self.period_s * 1e3
+        mismatch_warned = False
+        while not self._stopped:
+            sample = await self.telemetry.wait_sample(STALE_S)
+            now = time.monotonic()
+            if sample is None:  # the vehicle's clock stands still: nothing to log
+                last = self.telemetry.sample
+                self._blind(last.time_boot_ms * 1000)
+                continue
+            ticks = self._boot_ticks(sample)
+            k = round(ticks)
+            if abs(ticks - k) > 0.25 and not mismatch_warned:
+                mismatch_warned = True
+                warn(f"the vehicle's ticks are not {period_ms:g} ms apart: give it this --rate-hz")
+            if k <= self._k:
+                continue  # a sample of a tick already answered
+            self._k = k  # ticks the vehicle skipped are no deadlines missed: it waits for us
+            self._tick(now, now - sample.arrival_s, sample.time_boot_ms * 1000)
+
+    def _tick(self, now: float, late_s: float, time_us: int) -> None:
+        """Estimate, look up the reference window, solve, send the setpoint stamped time_us."""
+        cpu_s = time.thread_time()
+        sample = self.telemetry.sample
+        if self.telemetry.stale(now):
+            self._blind(time_us)
+            self._log(sample, None, cpu_s, late_s, math.nan)
+            return
+        if self._stale_since is not None:
+            gap_s = sample.arrival_s - self._stale_since
+            warn(f"telemetry back after a {gap_s:.2f} s gap: estimator re-initialized")
+            self._restart_estimator(sample)
+            self._stale_since, self.recovered_s = None, sample.arrival_s
+        fresh = sample.seq != self._seq
+        self._seq = sample.seq
+        self._sample_k = min(self._taken_at(sample), self._k)  # not after now, whatever delay_s
+        uplink = self.uplink_ticks
+        x_hat, self._force = self.estimator.update(
+            sample.state if fresh else None, self._sample_k, self._k, uplink
+        )
+        ref_state, ref_wrench, ref_rate = self.plan.reference.window(
+            self.plan.index(self._k + uplink), self.window, self._force
+        )
+        self.ref_state = ref_state[0]
+        out = self.controller.command(x_hat, ref_state, ref_wrench, ref_rate)
+        if out.info.get("status") == "interrupted":
+            # OSQP's Ctrl-C listener swallowed a SIGINT that arrived during the solve: pass it on
+            signal.raise_signal(signal.SIGINT)
+        self.output.send(out, time_us)
+        self.sent += 1
+        self.estimator.sent(self._k, out.wrench)
+        latency_s = time.monotonic() - sample.arrival_s if fresh else math.nan
+        self._log(sample, out, cpu_s, late_s, latency_s)
+
+    def _blind(self, time_us: int) -> None:
+        """Stale telemetry: send the safe command; warn once per episode."""
+        if self._stale_since is None:
+            self._stale_since = self.telemetry.sample.arrival_s  # the last sample seen
+            self.stats.stale_episodes += self.flying
+            warn(f"telemetry stale (> {STALE_S:g} s): sending hover thrust, level")
+        self.ref_state = self.plan.reference.state_at(self.plan.index(self._k + self.uplink_ticks))
+        self.output.send_safe(float(self.telemetry.sample.state[5]), time_us)
+        self.sent += 1
+        self.estimator.sent(self._k, self.hover)
+
+    def _log(self, sample: Sample, out: ControlOutput | None, cpu_s: float, late_s, latency_s):
+        if not self.flying:
+            return
+        work_s = time.thread_time() - cpu_s
+        stats = self.stats
+        stats.ticks += 1
+        stats.safe_ticks += out is None
+        if self.recorder is None:
+            return
+        if out is None:
+            shares, wrench, solve = self.hover_share, self.hover, (0.0, 0, 0)
+        else:
+            shares = out.rotor_thrusts_n / self.vehicle.motor_thrust_max_n
+            wrench, solve = out.wrench, (out.solve_ms, out.fallback, out.saturated)
+        ref = self.plan.reference.state_at(self.plan.index(self._sample_k))
+        self.recorder.append(
+            (
+                self.flight_time_s,
+                *sample.state,
+                *ref[:3],
+                ref[5],
+                *shares,
+                *wrench,
+                *self._force,
+                *solve,
+                late_s * 1e3,
+                work_s * 1e3,
+                latency_s * 1e3,
+                out is None,
+            )
+        )

@@ -1,0 +1,225 @@
+"""Output adapters: one controller command -> the setpoint message an autopilot accepts.
+
+The controller commands a wrench (T, τx, τy, τz) and predicts the state one tick ahead; each
+adapter turns that into one MAVLink message, with `mavquad.core.mixer.Mixer.normalize` as the only
+normalization (PROTOCOL.md):
+
+- ``actuator``: SET_ACTUATOR_CONTROL_TARGET group 0, controls = normalized (roll, pitch, yaw
+  torque, thrust).  What mavquad-sitl's generic profile flies; PX4 (since v1.14) and ArduPilot
+  ignore it.
+- ``rates``: SET_ATTITUDE_TARGET with body rates and normalized collective thrust, attitude
+  ignored.  The default for PX4 and ArduPilot.  The rates are the predicted ones (one tick
+  ahead) led by the motor time constant τ_m: ω⁺ + τ_m J⁻¹ τ.  The autopilot's rate loop only
+  reaches a setpoint through its motors' lag, which our model already spent once between the
+  torque and ω⁺; without the lead the loop carries that lag twice (in mavquad-sitl's px4
+  profile the paper's step then tilts past 70° instead of 43°).
+- ``attitude``: SET_ATTITUDE_TARGET with an attitude as a quaternion and thrust, rates
+  ignored.  The autopilot's attitude loop is P on the attitude error (PX4's MC_ROLL_P, ...):
+  rate setpoint = P (q_sp - q).  Sending the predicted attitude itself would add a lag of
+  1 / P that the model does not know (the paper's step then overshoots 265 % in mavquad-sitl's
+  px4 profile); so the attitude sent is the predicted one turned by ω / P (body axes), with ω
+  the rates the ``rates`` output would send: the P loop then asks for those rates.  P must be
+  the autopilot's: `--attitude-p`, or read from its parameters (PX4 MC_ROLL_P, MC_PITCH_P,
+  MC_YAW_P; ArduPilot ATC_ANG_RLL_P, ...), or their defaults when it does not answer.
+
+Each also has a safe command for when telemetry goes stale: hover thrust, no torque
+(actuator) or level attitude at the last heading (both SET_ATTITUDE_TARGET adapters).
+
+Autopilots (`AUTOPILOTS`): which output `--output auto` picks and which mode hands control to
+an offboard computer (MAV_CMD_DO_SET_MODE param1 = 1 custom, param2 / param3 = custom modes).
+
+- MAV_AUTOPILOT_GENERIC (mavquad-sitl generic): actuator; custom mode 1 = EXTERNAL, which
+  arming enters by itself while setpoints stream, so it arms first and confirms the mode after.
+- MAV_AUTOPILOT_PX4: rates; OFFBOARD, main mode 6 (HEARTBEAT custom_mode 6 << 16), before
+  arming.  Setpoints must stream for about a second before the switch and keep coming
+  (COM_OF_LOSS_T, 1 s).
+- MAV_AUTOPILOT_ARDUPILOTMEGA (Copter): rates; GUIDED_NOGPS, mode 20, before arming.  Untested.
+  ArduCopter reads SET_ATTITUDE_TARGET's thrust as a climb-rate demand (0.5 = hold
+  altitude) unless GUID_OPTIONS bit 3 (value 8, "SetAttitudeTarget interprets thrust as
+  thrust") is set: set it, or the normalized thrust sent here is misread.  Attitude and rate
+  targets time out after GUID_TIMEOUT (default 3 s).  (ArduPilot wiki,
+  copter-commands-in-guided-mode; ArduCopter mode_guided.cpp.)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from mavquad.control.common import ControlOutput
+from mavquad.core.dynamics import hover_wrench
+from mavquad.core.frames import (
+    quaternion_from_euler,
+    quaternion_from_rotation_vector,
+    quaternion_multiply,
+)
+from mavquad.core.mixer import Mixer
+from mavquad.core.vehicle import Vehicle
+from mavquad.mavlink.link import MavLink
+from mavquad.mavlink.telemetry import AUTOPILOT_COMPONENT
+
+OUTPUTS = ("actuator", "rates", "attitude")
+_IGNORE_RATES = (
+    mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+    | mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+    | mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
+)
+_IGNORE_ATTITUDE = mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+_IDENTITY = (1.0, 0.0, 0.0, 0.0)
+_CONTROLS_MIN = np.array([-1.0, -1.0, -1.0, 0.0])  # roll, pitch, yaw torque; thrust
+# the attitude loop's P gains (roll, pitch, yaw; 1/s): parameter names and defaults
+PX4_ATTITUDE_P = {"MC_ROLL_P": 6.5, "MC_PITCH_P": 6.5, "MC_YAW_P": 2.8}
+ARDUPILOT_ATTITUDE_P = {"ATC_ANG_RLL_P": 4.5, "ATC_ANG_PIT_P": 4.5, "ATC_ANG_YAW_P": 4.5}
+
+
+@dataclass(frozen=True)
+class Autopilot:
+    """What an autopilot family needs from an offboard computer."""
+
+    name: str
+    output: str  # the --output auto picks
+    mode_name: str
+    mode_params: tuple[float, float]  # DO_SET_MODE param2, param3
+    custom_mode: int  # HEARTBEAT custom_mode while in that mode
+    arm_first: bool  # arm, then switch mode (else switch, then arm)
+    attitude_p: dict[str, float]  # attitude P gain parameters (roll, pitch, yaw) and defaults
+
+
+AUTOPILOTS = {
+    mavlink2.MAV_AUTOPILOT_GENERIC: Autopilot(
+        "generic",
+        "actuator",
+        "EXTERNAL",
+        (1, 0),
+        1,
+        True,
+        PX4_ATTITUDE_P,  # mavquad-sitl's
+    ),
+    mavlink2.MAV_AUTOPILOT_PX4: Autopilot(
+        "px4", "rates", "OFFBOARD", (6, 0), 6 << 16, False, PX4_ATTITUDE_P
+    ),
+    mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA: Autopilot(
+        "ardupilot", "rates", "GUIDED_NOGPS", (20, 0), 20, False, ARDUPILOT_ATTITUDE_P
+    ),
+}
+
+
+def autopilot_for(autopilot_type: int) -> Autopilot:
+    """The Autopilot entry of a HEARTBEAT's autopilot field; ValueError if unsupported."""
+    if autopilot_type not in AUTOPILOTS:
+        entry = mavlink2.enums["MAV_AUTOPILOT"].get(autopilot_type)
+        name = entry.name if entry else str(autopilot_type)
+        raise ValueError(f"unsupported autopilot {name}: mavquad flies generic, PX4, ArduPilot")
+    return AUTOPILOTS[autopilot_type]
+
+
+def hover_controls(vehicle: Vehicle) -> np.ndarray:
+    """The normalized controls (roll, pitch, yaw torque, thrust) that hold vehicle in hover."""
+    return Mixer.for_vehicle(vehicle).normalize(hover_wrench(vehicle))
+
+
+class Output:
+    """Common part: the link, the vehicle's mixer and the addressee of every setpoint."""
+
+    name = ""
+
+    def __init__(self, link: MavLink, vehicle: Vehicle, target: int):
+        self.link, self.target = link, target
+        self.mixer = Mixer.for_vehicle(vehicle)
+        self.hover_controls = hover_controls(vehicle)
+
+    def send(self, out: ControlOutput, time_us: int) -> None:
+        """The setpoint for one controller command, stamped time_us (lockstep echoes it)."""
+        raise NotImplementedError
+
+    def send_safe(self, yaw_rad: float, time_us: int) -> None:
+        """Hover thrust and level (or no torque): what to send while blind."""
+        raise NotImplementedError
+
+
+class ActuatorOutput(Output):
+    """SET_ACTUATOR_CONTROL_TARGET group 0: normalized torques and thrust."""
+
+    name = "actuator"
+
+    def send(self, out: ControlOutput, time_us: int) -> None:
+        self._controls(self.mixer.normalize(out.wrench), time_us)
+
+    def send_safe(self, yaw_rad: float, time_us: int) -> None:
+        self._controls(self.hover_controls, time_us)
+
+    def _controls(self, controls: np.ndarray, time_us: int) -> None:
+        # the message's ranges (a saturated wrench is inside them but for rounding)
+        controls = np.clip(controls, _CONTROLS_MIN, 1.0)
+        padded = [*map(float, controls), 0.0, 0.0, 0.0, 0.0]
+        self.link.send(
+            self.link.mav.set_actuator_control_target_encode(
+                time_us, 0, self.target, AUTOPILOT_COMPONENT, padded
+            )
+        )
+
+
+class AttitudeTargetOutput(Output):
+    """SET_ATTITUDE_TARGET, level at hover thrust when blind; subclasses choose what to fly."""
+
+    def send_safe(self, yaw_rad: float, time_us: int) -> None:
+        level = quaternion_from_euler(0.0, 0.0, yaw_rad)
+        self._send(time_us, _IGNORE_RATES, level, (0.0, 0.0, 0.0), float(self.hover_controls[3]))
+
+    def _send(self, time_us, type_mask, q, rates, thrust) -> None:
+        thrust = min(1.0, max(0.0, thrust))  # the message's range; rounding may leave it
+        self.link.send(
+            self.link.mav.set_attitude_target_encode(
+                time_us // 1000, self.target, AUTOPILOT_COMPONENT, type_mask, q, *rates, thrust
+            )
+        )
+
+
+class RatesOutput(AttitudeTargetOutput):
+    """SET_ATTITUDE_TARGET: the predicted body rates, led by τ_m, and collective thrust."""
+
+    name = "rates"
+
+    def __init__(self, link: MavLink, vehicle: Vehicle, target: int):
+        super().__init__(link, vehicle, target)
+        # lead per unit torque: τ_m J⁻¹ (s / kg m²)
+        self.lead = vehicle.motor_time_constant_s / np.array(vehicle.inertia_kg_m2)
+
+    def send(self, out: ControlOutput, time_us: int) -> None:
+        self._send(time_us, _IGNORE_ATTITUDE, _IDENTITY, self.wanted(out), self.thrust(out))
+
+    def thrust(self, out: ControlOutput) -> float:
+        """The collective thrust to ask for, normalized 0..1."""
+        return float(self.mixer.normalize(out.wrench)[3])
+
+    def wanted(self, out: ControlOutput) -> np.ndarray:
+        """Body rates to ask for (rad/s): the predicted ones, led by the motor lag."""
+        return out.predicted_state[9:12] + self.lead * out.wrench[1:]
+
+
+class AttitudeOutput(RatesOutput):
+    """SET_ATTITUDE_TARGET: the attitude whose error the autopilot's P loop turns into the
+    rates the rates output would send, as a quaternion, and collective thrust."""
+
+    name = "attitude"
+
+    def __init__(self, link: MavLink, vehicle: Vehicle, target: int, attitude_p=None):
+        super().__init__(link, vehicle, target)
+        self.attitude_p = np.asarray(attitude_p or tuple(PX4_ATTITUDE_P.values()), dtype=float)
+
+    def send(self, out: ControlOutput, time_us: int) -> None:
+        predicted = quaternion_from_euler(*out.predicted_state[3:6])
+        ahead = quaternion_from_rotation_vector(self.wanted(out) / self.attitude_p)
+        q = quaternion_multiply(predicted, ahead)  # turned by ω / P in body axes
+        self._send(time_us, _IGNORE_RATES, q, (0.0, 0.0, 0.0), self.thrust(out))
+
+
+def make_output(name: str, link: MavLink, vehicle: Vehicle, target: int, attitude_p=None) -> Output:
+    """The adapter called name (one of OUTPUTS) for vehicle, addressed to system target;
+    attitude_p: the autopilot's attitude P gains (roll, pitch, yaw; 1/s) for ``attitude``."""
+    if name == AttitudeOutput.name:
+        return AttitudeOutput(link, vehicle, target, attitude_p)
+    kinds = {k.name: k for k in (ActuatorOutput, RatesOutput)}
+    return kinds[name](link, vehicle, target)

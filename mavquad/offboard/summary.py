@@ -1,0 +1,135 @@
+"""After `mavquad fly`: summary.json (loop, latency, tracking, step) and the lines printed."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+from mavquad.analysis.flightlog import read_csv
+from mavquad.analysis.metrics import flight_metrics, percentile_stats
+from mavquad.analysis.report import report
+
+LOOP_PERCENTILES = (50, 99, 99.9)  # of tick lateness, work and latency in summary.json
+
+
+def summarize(flight, log_dir: Path) -> str:
+    """Write metrics.json and summary.json of a flown flight; return a few lines about it."""
+    loop, args = flight.loop, flight.args
+    log = read_csv(log_dir / "flight.csv")
+    metrics = report(log_dir, {"flight": log})["flight"]
+    stats = loop.stats
+    wall_s = (stats.ended_s or time.monotonic()) - stats.started_s
+    flown_s = float(log["t"][-1]) + loop.period_s
+    scheduled = round(flown_s / loop.period_s)  # ticks due, run or skipped
+    summary = {
+        "trajectory": args.trajectory,
+        "controller": args.controller,
+        "output": flight.output_name,
+        "autopilot": flight.autopilot.name,
+        "lockstep": args.lockstep,
+        "rate_hz": loop.config.rate_hz,
+        **asdict(stats),
+        "deadline_share": 1.0 - stats.missed_deadlines / scheduled,
+        "flown_s": flown_s,
+        "wall_s": wall_s,
+        "real_time_factor": flown_s / wall_s if wall_s > 0 else None,
+        "tick_late_ms": percentile_stats(log["tick_late_ms"], LOOP_PERCENTILES),
+        "work_ms": percentile_stats(log["work_ms"], LOOP_PERCENTILES),
+        "latency_ms": percentile_stats(log["latency_ms"], LOOP_PERCENTILES),  # NaN: no sample
+        "solve_ms": metrics["solve_ms"],
+        "link": flight.link.stats.as_dict(),
+        "signed": flight.link.signing,
+        "delay": _delay_summary(flight),
+        "retakes_s": flight.retakes_s,
+    }
+    lines = [
+        f"flew {args.trajectory} with {args.controller} over {flight.output_name} "
+        f"({flight.autopilot.name}, {loop.config.rate_hz:g} Hz"
+        f"{', lockstep' if args.lockstep else ''}): {flown_s:.1f} s in {wall_s:.1f} s, "
+        f"{stats.ticks} ticks, {stats.missed_deadlines} missed deadlines "
+        f"({100 * summary['deadline_share']:.1f} % on time), tick late p99 "
+        f"{_fmt(summary['tick_late_ms']['p99'], 'ms')}",
+        f"tracking RMSE {metrics['rmse_m']:.3f} m (x {metrics['rmse_axis_m']['x']:.3f}, "
+        f"y {metrics['rmse_axis_m']['y']:.3f}, z {metrics['rmse_axis_m']['z']:.3f}), "
+        f"max error {metrics['max_error_m']:.3f} m, max tilt {metrics['max_tilt_deg']:.1f} deg",
+    ]
+    summary["pattern"] = _pattern_metrics(log, flight.mission)
+    pattern = summary["pattern"]
+    lines.append(
+        f"{args.trajectory} alone (take-off and landing left out): RMSE "
+        f"{_fmt_mm(pattern['rmse_m'])}, max error {_fmt_mm(pattern['max_error_m'])}"
+    )
+    if "step" in [segment.name for segment in flight.mission.segments]:
+        summary["step"] = _step_metrics(log, flight.mission.span_s("step"))
+        for axis, m in summary["step"].items():
+            lines.append(
+                f"step {axis}: rise {_fmt(m['rise_s'], 's')}, settle {_fmt(m['settle_s'], 's')}, "
+                f"overshoot {_fmt(m['overshoot_pct'], '%')}"
+            )
+    solve, latency = metrics["solve_ms"], summary["latency_ms"]
+    lines.append(
+        f"solve p50 {_fmt(solve['p50'], 'ms')}, p99 {_fmt(solve['p99'], 'ms')}; telemetry to "
+        f"setpoint p50 {_fmt(latency['p50'], 'ms')}, p99 {_fmt(latency['p99'], 'ms')}"
+    )
+    delay = summary["delay"]
+    lines.append(
+        f"link round trip {_fmt(delay['round_trip_ms'], 'ms')} ({delay['source']}), "
+        f"compensated {delay['compensated_ticks']} ticks"
+    )
+    if stats.stale_episodes:
+        lines.append(
+            f"telemetry lost {stats.stale_episodes} time(s): {stats.safe_ticks} safe ticks, "
+            f"{len(flight.retakes_s)} take-over(s) after a failsafe"
+        )
+    (log_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    lines.append(f"logs: {log_dir}/ flight.csv, flight.tlog, metrics.json, summary.json")
+    return "\n".join(lines)
+
+
+def _delay_summary(flight) -> dict:
+    """The measured link delay and the one compensated (ms, ticks), and where it came from."""
+    round_trip_s, loop = flight.telemetry.round_trip_s, flight.loop
+    if flight.args.telemetry_delay_ms is not None:
+        source = "override"
+    else:
+        source = "timesync" if round_trip_s is not None else "none"
+    return {
+        "source": source,
+        "round_trip_ms": None if round_trip_s is None else round_trip_s * 1e3,
+        "one_way_ms": None if round_trip_s is None else round_trip_s * 1e3 / 2,
+        "compensated_ms": loop.delay_s * 1e3,
+        "compensated_ticks": loop.delay_ticks,
+        "samples_dropped": loop.estimator.dropped,  # older than one already fused
+    }
+
+
+def _part(log, span_s: tuple[float, float]) -> dict:
+    """The rows of log with start <= t < end."""
+    start_s, end_s = span_s
+    inside = (log["t"] >= start_s) & (log["t"] < end_s)
+    return {k: v[inside] for k, v in log.items()}
+
+
+def _step_metrics(log, span_s: tuple[float, float]) -> dict:
+    """Step response per axis over one span of the flight."""
+    return flight_metrics(_part(log, span_s), step_axes=("x", "y", "z"))["step"]
+
+
+def _pattern_metrics(log, mission) -> dict:
+    """Tracking over the flown pattern alone: from the end of the take-off to the start of the
+    landing. The landing's reference ends below the ground and the vehicle stops on it, and how
+    long it sits there before the disarm depends on the vehicle's land detector, not on control."""
+    span_s = (mission.span_s("takeoff")[1], mission.span_s("landing")[0])
+    metrics = flight_metrics(_part(log, span_s))
+    keys = ("rmse_m", "rmse_axis_m", "max_error_m", "max_tilt_deg")
+    return {"span_s": list(span_s), **{key: metrics[key] for key in keys}}
+
+
+def _fmt(value, unit: str) -> str:
+    return "n/a" if value is None else f"{value:.2f} {unit}"
+
+
+def _fmt_mm(value_m: float | None) -> str:
+    return "n/a" if value_m is None else f"{value_m * 1e3:.1f} mm"

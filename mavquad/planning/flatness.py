@@ -1,0 +1,183 @@
+"""Differential flatness: a trajectory's position, its derivatives and yaw -> full state and
+wrench references (the paper's FMPC idea), sampled once on the controller's time grid.
+
+    T b3 = m (g e_z - a)                     body z axis b3 and thrust T from acceleration
+    R = [b1 b2 b3], b1 ∥ (-sin ψ, cos ψ, 0) × b3    (so that ψ is the ZYX yaw)
+    q = -m j·b1 / T,  p = m j·b2 / T,  r from ψ'          rates from jerk
+    τ = J ω' + ω × J ω                                    torques (ω' by differencing)
+
+Feeding these as references lets the controller anticipate instead of lagging behind.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mavquad.core.frames import wrap_angle
+from mavquad.core.mixer import Mixer
+from mavquad.core.vehicle import GRAVITY_MPS2, Vehicle
+from mavquad.planning.trajectories import SmoothMove, smoothstep7
+
+
+@dataclass
+class Reference:
+    """Flat references on a uniform time grid t_s (K,), spaced dt_s.
+
+    `thrust_vector_n` is m (g e_z - a), the thrust the trajectory needs with no external force;
+    `window` adds an estimated force to it, so the attitude and thrust references already hold
+    against wind (nonlinearly, not through a small-angle correction).
+    """
+
+    t_s: np.ndarray
+    state: np.ndarray
+    wrench: np.ndarray
+    wrench_rate: np.ndarray
+    thrust_vector_n: np.ndarray
+    dt_s: float
+
+    def state_at(self, k: int) -> np.ndarray:
+        """The reference state (12,) at tick k, the last past the end (no force applied)."""
+        return self.state[min(k, len(self.t_s) - 1)]
+
+    def window(self, k: int, length: int, force_ned=None):
+        """(state (L, 12), wrench (L, 4), wrench rate (L, 4)) for ticks k … k+L-1 under a
+        constant external force, holding the last sample past the end."""
+        idx = np.minimum(np.arange(k, k + length), len(self.t_s) - 1)
+        state, wrench = self.state[idx], self.wrench[idx]
+        if force_ned is not None and np.any(force_ned):
+            state, wrench = state.copy(), wrench.copy()
+            euler, thrust = attitude_and_thrust(self.thrust_vector_n[idx] + force_ned, state[:, 5])
+            state[:, 3:5] = euler[:, :2]
+            wrench[:, 0] = thrust
+        return state, wrench, self.wrench_rate[idx]
+
+
+def attitude_and_thrust(thrust_vector_n: np.ndarray, yaw: np.ndarray):
+    """ZYX Euler angles (L, 3) and thrust (L,) that point body -z along each thrust vector.
+
+    Body z is b3 = thrust vector / |thrust vector|; ZYX yaw ψ keeps body x perpendicular to
+    the horizontal y_c = (-sin ψ, cos ψ, 0), so b1 = y_c × b3 / |y_c × b3|.  Written by
+    components: this runs every control tick on the preview window.
+    """
+    tx, ty, tz = thrust_vector_n[:, 0], thrust_vector_n[:, 1], thrust_vector_n[:, 2]
+    thrust = np.sqrt(tx * tx + ty * ty + tz * tz)
+    b3x, b3y, b3z = tx / thrust, ty / thrust, tz / thrust
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    # y_c × b3 with y_c = (-sy, cy, 0)
+    b1x, b1y, b1z = cy * b3z, sy * b3z, -sy * b3y - cy * b3x
+    norm = np.sqrt(b1x * b1x + b1y * b1y + b1z * b1z)
+    b1x, b1y, b1z = b1x / norm, b1y / norm, b1z / norm
+    b2z = b3x * b1y - b3y * b1x  # (b3 × b1)_z
+    # R = [b1 b2 b3]; the same extraction as frames.euler_from_rotation, vectorized
+    euler = np.column_stack(
+        [np.arctan2(b2z, b3z), -np.arcsin(np.clip(b1z, -1.0, 1.0)), np.arctan2(b1y, b1x)]
+    )
+    return euler, thrust
+
+
+def coordinated_yaw(thrust_vector_n, jerk, yaw_cmd, yaw_rate_cmd, mass_kg, dt_s, return_s):
+    """Heading reference (yaw, yaw rate) that needs no body yaw rate from tilting.
+
+    Holding ZYX yaw exactly while rolling and pitching together takes body yaw rate r, and its
+    yaw torque can exceed what the rotors make (a plus frame has about a seventh of its roll
+    authority in yaw).  Here the heading turns as the tilt makes it (r = 0) and returns to the
+    commanded yaw with time constant return_s.  Integrated once along the grid.
+    """
+    yaw = np.empty(len(yaw_cmd))
+    yaw_rate = np.empty(len(yaw_cmd))
+    psi = float(yaw_cmd[0])
+    for k in range(len(yaw_cmd)):
+        euler, thrust = attitude_and_thrust(thrust_vector_n[k : k + 1], np.array([psi]))
+        roll, pitch = euler[0, 0], euler[0, 1]
+        b1 = (math.cos(pitch) * math.cos(psi), math.cos(pitch) * math.sin(psi), -math.sin(pitch))
+        q = -mass_kg * float(np.dot(jerk[k], b1)) / float(thrust[0])
+        rate = (
+            math.sin(roll) * q / math.cos(pitch)
+            + yaw_rate_cmd[k]
+            + wrap_angle(yaw_cmd[k] - psi) / return_s
+        )
+        yaw[k], yaw_rate[k] = psi, rate
+        psi += rate * dt_s
+    return yaw, yaw_rate
+
+
+def flat_reference(
+    vehicle: Vehicle, trajectory, t_s: np.ndarray, yaw_return_s: float | None = 2.0
+) -> Reference:
+    """State and wrench references for `trajectory` on the uniform time grid t_s.
+
+    yaw_return_s: None holds the commanded yaw exactly; a time constant lets the heading
+    follow `coordinated_yaw` instead.
+    """
+    t_s = np.asarray(t_s, dtype=float)
+    sample = trajectory.sample(t_s)
+    m = vehicle.mass_kg
+    dt = float(t_s[1] - t_s[0]) if len(t_s) > 1 else 1.0
+    thrust_vec = m * (np.array([0.0, 0.0, GRAVITY_MPS2]) - sample.acc)
+    yaw, yaw_rate = sample.yaw, sample.yaw_rate
+    if yaw_return_s is not None:
+        yaw, yaw_rate = coordinated_yaw(thrust_vec, sample.jerk, yaw, yaw_rate, m, dt, yaw_return_s)
+    euler, thrust = attitude_and_thrust(thrust_vec, yaw)
+    roll, pitch = euler[:, 0], euler[:, 1]
+    b1 = np.column_stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), -np.sin(pitch)])
+    b2 = np.cross(thrust_vec / thrust[:, None], b1)
+    q = -m * np.einsum("ij,ij->i", sample.jerk, b1) / thrust
+    p = m * np.einsum("ij,ij->i", sample.jerk, b2) / thrust
+    r = (yaw_rate * np.cos(pitch) - np.sin(roll) * q) / np.cos(roll)
+    rates = np.column_stack([p, q, r])
+    rates_dot = np.gradient(rates, dt, axis=0) if len(t_s) > 1 else np.zeros_like(rates)
+    inertia = np.array(vehicle.inertia_kg_m2)
+    torque = rates_dot * inertia + np.cross(rates, rates * inertia)
+    state = np.column_stack([sample.pos, roll, pitch, yaw, sample.vel, rates])
+    wrench = np.column_stack([thrust, torque])
+    wrench_rate = np.gradient(wrench, dt, axis=0) if len(t_s) > 1 else np.zeros_like(wrench)
+    return Reference(t_s, state, wrench, wrench_rate, thrust_vec, dt)
+
+
+def reference_margins(vehicle: Vehicle, reference: Reference) -> tuple[float, float, float]:
+    """(max tilt in rad, max and min rotor thrust as shares of the rotor limit) a reference needs.
+
+    Yaw torque is left out: the mixer gives it up first when the rotors cannot make it all.
+    """
+    tilt = np.arccos(np.clip(np.cos(reference.state[:, 3]) * np.cos(reference.state[:, 4]), -1, 1))
+    wrench = reference.wrench.copy()
+    wrench[:, 3] = 0.0
+    rotor = Mixer.for_vehicle(vehicle).rotor_thrusts(wrench.T) / vehicle.motor_thrust_max_n
+    return float(tilt.max()), float(rotor.max()), float(rotor.min())
+
+
+def fastest_feasible_duration(
+    vehicle: Vehicle,
+    start_ned,
+    end_ned,
+    tilt_max_rad: float,
+    profile=smoothstep7,
+    rotor_share_max: float = 0.92,
+    dt_s: float = 0.002,
+) -> float:
+    """Shortest `SmoothMove` duration whose flat reference stays within the tilt limit and the
+    rotor limits (with a margin for feedback), by bisection: a step shaped to the vehicle.
+    """
+    idle_share = vehicle.motor_thrust_min_n / vehicle.motor_thrust_max_n
+    rotor_share_min = idle_share + (1.0 - rotor_share_max)
+
+    def feasible(duration: float) -> bool:
+        move = SmoothMove(start_ned, end_ned, duration, profile=profile)
+        ref = flat_reference(vehicle, move, np.arange(-0.1, duration + 0.1, dt_s))
+        tilt, rotor_max, rotor_min = reference_margins(vehicle, ref)
+        return (
+            tilt <= tilt_max_rad and rotor_max <= rotor_share_max and rotor_min >= rotor_share_min
+        )
+
+    lo, hi = 0.05, 0.5
+    while not feasible(hi):
+        lo, hi = hi, hi * 2
+        if hi > 100:
+            raise ValueError("no feasible duration below 100 s for this move")
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if feasible(mid) else (mid, hi)
+    return hi

@@ -1,0 +1,134 @@
+"""The plant: rigid body, rotors with first-order lag and saturation, drag, wind and ground.
+
+Integrated with classical RK4 at a fixed physics step (1 kHz by default), independent of how
+often the controller commands it.  The rigid-body equations are `mavquad.core.dynamics.derivative`
+(the same ones the controller linearizes); this module adds what the controller does not model
+exactly: rotor speed dynamics, ω² thrust and drag torque, quadratic air drag on airspeed, wind
+and ground contact.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mavquad.core.dynamics import NX, derivative
+from mavquad.core.mixer import mixer_matrix
+from mavquad.core.vehicle import Vehicle
+
+
+class Plant:
+    """One simulated quadcopter; commands are rotor thrusts (N), the clock is simulated time."""
+
+    def __init__(
+        self,
+        vehicle: Vehicle,
+        wind=None,
+        physics_dt_s: float = 0.001,
+        state=None,
+        ground_z_ned_m: float = 0.0,
+    ):
+        if physics_dt_s <= 0:
+            raise ValueError(f"physics_dt_s must be > 0, got {physics_dt_s}")
+        self.vehicle = vehicle
+        self.wind = wind
+        self.physics_dt_s = physics_dt_s
+        self.t_s = 0.0
+        self.ground_z_ned_m = ground_z_ned_m
+        self.x = [0.0] * NX if state is None else [float(v) for v in state]
+        self._mass = vehicle.mass_kg
+        self._inertia = vehicle.inertia_kg_m2
+        self._drag = vehicle.drag_factor_kg_per_m
+        self._k_thrust = vehicle.k_thrust
+        self._w_min = vehicle.motor_speed_min_radps
+        self._w_max = vehicle.motor_speed_max_radps
+        self._tau_m = vehicle.motor_time_constant_s
+        self._mix = tuple(tuple(float(v) for v in row) for row in mixer_matrix(vehicle))
+        hover = math.sqrt(vehicle.weight_n / 4.0 / vehicle.k_thrust)
+        on_ground = self.x[2] >= ground_z_ned_m
+        self.rotor_speed_radps = [self._w_min if on_ground else hover] * 4
+        self.rotor_speed_command_radps = list(self.rotor_speed_radps)
+        self.on_ground = on_ground
+
+    @property
+    def state(self) -> np.ndarray:
+        """The 12-state vector of `mavquad.core.dynamics`."""
+        return np.array(self.x)
+
+    def command_rotor_thrusts(self, thrusts_n) -> None:
+        """Set each rotor's thrust demand; speeds saturate at the motor limits."""
+        k, lo, hi = self._k_thrust, self._w_min, self._w_max
+        self.rotor_speed_command_radps = [
+            min(hi, max(lo, math.sqrt(max(0.0, float(f)) / k))) for f in thrusts_n
+        ]
+
+    def stop_rotors(self) -> None:
+        """Command every rotor to standstill: disarmed, below the idle speed of armed motors."""
+        self.rotor_speed_command_radps = [0.0] * 4
+
+    def wrench(self, rotor_speed_radps=None) -> list[float]:
+        """Body wrench (T, τx, τy, τz) the rotors make at the given (default: current) speeds."""
+        w = self.rotor_speed_radps if rotor_speed_radps is None else rotor_speed_radps
+        k = self._k_thrust
+        f = [k * wi * wi for wi in w]
+        return [r[0] * f[0] + r[1] * f[1] + r[2] * f[2] + r[3] * f[3] for r in self._mix]
+
+    def wind_ned(self) -> tuple[float, float, float]:
+        return (0.0, 0.0, 0.0) if self.wind is None else self.wind.velocity_ned(self.t_s)
+
+    def advance(self, duration_s: float) -> None:
+        """Integrate forward by duration_s in whole physics steps (rounded to the nearest)."""
+        steps = max(1, round(duration_s / self.physics_dt_s))
+        for _ in range(steps):
+            self._step(self.physics_dt_s)
+
+    def _rates(self, x, w, wind):
+        """Derivative of (rigid body, rotor speeds) for RK4."""
+        air = (x[6] - wind[0], x[7] - wind[1], x[8] - wind[2])
+        speed = math.sqrt(air[0] * air[0] + air[1] * air[1] + air[2] * air[2])
+        c = -self._drag * speed
+        dx = derivative(
+            x, self.wrench(w), (c * air[0], c * air[1], c * air[2]), self._mass, self._inertia
+        )
+        tau = self._tau_m
+        dw = [(wc - wi) / tau for wc, wi in zip(self.rotor_speed_command_radps, w, strict=True)]
+        return dx, dw
+
+    def _step(self, h: float) -> None:
+        x, w = self.x, self.rotor_speed_radps
+        wind = self.wind_ned()
+        k1x, k1w = self._rates(x, w, wind)
+        x2 = [a + 0.5 * h * b for a, b in zip(x, k1x, strict=True)]
+        w2 = [a + 0.5 * h * b for a, b in zip(w, k1w, strict=True)]
+        k2x, k2w = self._rates(x2, w2, wind)
+        x3 = [a + 0.5 * h * b for a, b in zip(x, k2x, strict=True)]
+        w3 = [a + 0.5 * h * b for a, b in zip(w, k2w, strict=True)]
+        k3x, k3w = self._rates(x3, w3, wind)
+        x4 = [a + h * b for a, b in zip(x, k3x, strict=True)]
+        w4 = [a + h * b for a, b in zip(w, k3w, strict=True)]
+        k4x, k4w = self._rates(x4, w4, wind)
+        s = h / 6.0
+        self.x = [
+            a + s * (b + 2 * c + 2 * d + e)
+            for a, b, c, d, e in zip(x, k1x, k2x, k3x, k4x, strict=True)
+        ]
+        self.rotor_speed_radps = [
+            a + s * (b + 2 * c + 2 * d + e)
+            for a, b, c, d, e in zip(w, k1w, k2w, k3w, k4w, strict=True)
+        ]
+        self.t_s += h
+        self._ground_contact()
+
+    def _ground_contact(self) -> None:
+        """The ground carries the vehicle: it rests level on it and cannot sink below it."""
+        x, ground = self.x, self.ground_z_ned_m
+        if x[2] < ground or (x[2] == ground and x[8] < 0.0):
+            self.on_ground = False
+            return
+        self.on_ground = True
+        x[2] = ground
+        x[3] = x[4] = 0.0
+        x[6] = x[7] = 0.0
+        x[8] = min(0.0, x[8])
+        x[9] = x[10] = x[11] = 0.0
