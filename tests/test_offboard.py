@@ -32,6 +32,7 @@ from mavquad.sim.physics import Plant
 
 ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
 EXTERNAL = 1  # PROTOCOL.md: generic custom_mode in which actuator setpoints are applied
+LAND = 3  # and the one in which the autopilot lands by itself, then disarms
 FLY_TIMEOUT_S = 40.0
 LOCKSTEP_TIMEOUT_S = 1.0  # PROTOCOL.md: the vehicle advances anyway after this
 
@@ -111,6 +112,10 @@ class FakeAutopilot(threading.Thread):
             thrusts = np.clip(
                 self.mixer.rotor_thrusts(wrench), self.mixer.thrust_min_n, self.mixer.thrust_max_n
             )
+        elif self.armed and self.mode == LAND:  # sink on 90 % of the weight, disarm on the ground
+            thrusts = np.full(4, 0.9 * self.vehicle.weight_n / 4)
+            if self.plant.on_ground and self.plant.x[8] == 0.0:
+                self.armed = False
         self.plant.command_rotor_thrusts(thrusts)
         self.plant.advance(self.period_s)
         self.tick += 1
@@ -279,9 +284,13 @@ def test_sigterm_lands_disarms_and_keeps_the_logs(tmp_path):
         wait_for(lambda: fake.plant.x[2] < -0.9, 20, "the take-off")
         proc.send_signal(signal.SIGTERM)
         code, out, err = finish(proc)
-        assert code == 0, err
+        assert code == 4, err  # interrupted, landed
         assert_landed_and_disarmed(fake)
     assert "landing" in err
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["outcome"] == "interrupted"
+    phases = summary["phases"]  # cut at the signal: nothing measured past it
+    assert max(end for _, end in phases.values()) == pytest.approx(summary["ended_at_s"])
     log = read_csv(tmp_path / "flight.csv")
     assert log["t"][-1] < 15  # it did not fly the 30 s hover
     assert 0 <= log["z_ref"][-1] <= LANDING_BELOW_M  # landing, its reference at the ground
@@ -289,7 +298,16 @@ def test_sigterm_lands_disarms_and_keeps_the_logs(tmp_path):
     assert (tmp_path / "metrics.json").exists() and "logs:" in out
 
 
-def test_second_signal_disarms_at_once(tmp_path):
+def _disarms(fake: FakeAutopilot) -> list:
+    return [
+        m
+        for _, m in fake.messages("COMMAND_LONG")
+        if m.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM and m.param1 == 0
+    ]
+
+
+def test_second_signal_hands_the_landing_to_the_autopilot(tmp_path):
+    """A repeated Ctrl-C hurries the landing (the autopilot's LAND), it never disarms in flight."""
     with FakeAutopilot() as fake:
         proc = fly(fake.port, "--duration", "30", log_dir=tmp_path)
         wait_for(lambda: fake.plant.x[2] < -0.5, 20, "the take-off")
@@ -297,13 +315,24 @@ def test_second_signal_disarms_at_once(tmp_path):
         wait_for(lambda: fake.plant.x[8] > 0.05, 5, "the landing")  # signals do not queue
         proc.send_signal(signal.SIGINT)
         code, _, err = finish(proc)
-        disarms = [
-            m
-            for _, m in fake.messages("COMMAND_LONG")
-            if m.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM and m.param1 == 0
-        ]
-    assert code == 0, err
+        modes = [m.param2 for _, m in fake.messages("COMMAND_LONG") if m.command == 176]
+        assert_landed_and_disarmed(fake)
+        assert not _disarms(fake)  # it disarmed itself on the ground
+    assert code == 4, err
+    assert modes[-1] == LAND
+    assert "handing back: LAND: MAV_RESULT_ACCEPTED" in err
+
+
+def test_sigquit_is_the_emergency_stop(tmp_path):
+    with FakeAutopilot() as fake:
+        proc = fly(fake.port, "--duration", "30", log_dir=tmp_path)
+        wait_for(lambda: fake.plant.x[2] < -0.5, 20, "the take-off")
+        proc.send_signal(signal.SIGQUIT)
+        code, _, err = finish(proc)
+        disarms = _disarms(fake)
+    assert code == 4, err
     assert disarms and disarms[0].param2 == 21196  # forced: it was in the air
+    assert "emergency stop" in err
 
 
 def test_lockstep_flight_echoes_the_vehicle_time(tmp_path):

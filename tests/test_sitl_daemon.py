@@ -388,7 +388,7 @@ def test_lockstep_advances_one_period_per_echo(tmp_path):
     ],
 )
 def test_bad_arguments_exit_nonzero_with_one_line(tmp_path, args, files, message):
-    vehicle = (ROOT / "mavquad" / "vehicles" / "default.toml").read_text()
+    vehicle = (ROOT / "mavquad" / "core" / "vehicles" / "default.toml").read_text()
     for name, content in files.items():
         text = vehicle.replace("mass_kg = 1.38", "mass_kg = -1.38") if content == "neg" else content
         (tmp_path / name).write_text(text)

@@ -13,7 +13,13 @@ from mavquad.control.mpc import MPCController
 from mavquad.core.dynamics import hover_wrench
 from mavquad.core.linear import discrete_model
 from mavquad.core.vehicle import Vehicle
-from mavquad.estimation.kalman import MEASURED_ALL, KalmanEstimator, NoiseLevels, OpenLoopLag
+from mavquad.estimation.kalman import (
+    MEASURED_ALL,
+    KalmanEstimator,
+    NoiseLevels,
+    PassThroughEstimator,
+)
+from mavquad.guard import GuardLimits
 
 CONTROLLERS = ("mpc", "lqr")
 
@@ -33,6 +39,7 @@ class ControllerConfig:
     noise: NoiseLevels = field(default_factory=NoiseLevels)
     measured: tuple[int, ...] = MEASURED_ALL
     yaw_return_s: float | None = 2.0
+    guard: GuardLimits = field(default_factory=GuardLimits)
 
     def __post_init__(self):
         if self.controller not in (*CONTROLLERS, "openloop"):
@@ -68,7 +75,7 @@ class ControllerConfig:
     def build_estimator(self, vehicle: Vehicle, initial_state: np.ndarray):
         model = discrete_model(vehicle, self.dt_s, self.motor_lag_in_model)
         if self.estimator == "none":
-            estimator = OpenLoopLag(vehicle, model, initial_state, hover_wrench(vehicle))
+            estimator = PassThroughEstimator(vehicle, model, initial_state, hover_wrench(vehicle))
         else:
             estimator = KalmanEstimator(
                 vehicle, model, self.noise, self.measured, initial_state, hover_wrench(vehicle)

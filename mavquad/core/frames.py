@@ -106,3 +106,37 @@ def paper_to_ned(xyz_up) -> np.ndarray:
 def ned_to_paper(xyz_ned) -> np.ndarray:
     """Inverse of paper_to_ned, for plots and tables in the paper's frame."""
     return paper_to_ned(xyz_ned)
+
+
+# The heading frame: world axes turned about z by a heading ψ (x along the heading, z down).
+# The hover model is linearized at yaw 0; written in the heading frame of the vehicle's heading,
+# its position and velocity errors obey that same model at any heading, because ZYX roll and
+# pitch are already measured in this frame (R = Rz(ψ) Ry(θ) Rx(φ)).
+STATE_XY_PAIRS = (0, 6)  # indices of (x, y) position and (vx, vy) velocity in the 12-state
+
+
+def turn_xy_pairs(values: np.ndarray, first_indices, angle_rad: float) -> np.ndarray:
+    """A copy of values (..., n) with each pair (i, i + 1) for i in first_indices turned by
+    angle_rad about z: the coordinates of the same vectors in axes turned by -angle_rad."""
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    out = np.array(values, dtype=float, copy=True)
+    for i in first_indices:
+        x, y = values[..., i], values[..., i + 1]
+        out[..., i] = c * x - s * y
+        out[..., i + 1] = s * x + c * y
+    return out
+
+
+def to_heading_frame(states: np.ndarray, heading_rad: float) -> np.ndarray:
+    """States (..., >= 12) from NED into the heading frame: x, y and vx, vy turned by -heading,
+    yaw measured from the heading; roll, pitch, z and body rates are unchanged."""
+    out = turn_xy_pairs(states, STATE_XY_PAIRS, -heading_rad)
+    out[..., 5] = (out[..., 5] - heading_rad + math.pi) % (2 * math.pi) - math.pi
+    return out
+
+
+def from_heading_frame(states: np.ndarray, heading_rad: float) -> np.ndarray:
+    """Inverse of to_heading_frame (yaw wrapped to (-π, π])."""
+    out = turn_xy_pairs(states, STATE_XY_PAIRS, heading_rad)
+    out[..., 5] = (out[..., 5] + heading_rad + math.pi) % (2 * math.pi) - math.pi
+    return out

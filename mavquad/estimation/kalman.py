@@ -3,8 +3,10 @@
 The filter carries the external NED force d as a random-walk state (ETH mav_control_rw's
 offset-free design): whatever the model misses, wind drag, a wrong mass, shows up in d, and the
 flat reference is recomputed to hold against it.  It predicts with the nonlinear model
-(`mavquad.core.dynamics.derivative`, RK4 over one control period) and corrects with the steady-state
-Kalman gain of the hover model, so a tick costs one short integration and one small product.
+(`mavquad.core.dynamics.derivative`, RK4 over one control period) and corrects with the
+steady-state Kalman gain of the hover model, so a tick costs one short integration and one small
+product.  That gain is the hover model's at yaw 0, so the correction is made in the heading frame
+of the predicted yaw (`mavquad.core.frames.to_heading_frame`): the same filter at any heading.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from mavquad.core.dynamics import NX, derivative
+from mavquad.core.frames import STATE_XY_PAIRS, turn_xy_pairs
 from mavquad.core.linear import DiscreteModel
 from mavquad.core.vehicle import Vehicle
 
@@ -77,13 +80,14 @@ class _Propagator:
         return x
 
 
-class OpenLoopLag(_Propagator):
+class PassThroughEstimator(_Propagator):
     """No estimation: the measurement is the state, d = 0; rotor-lag states run open loop."""
 
     def __init__(self, vehicle: Vehicle, model: DiscreteModel, initial_state, initial_wrench):
         super().__init__(vehicle, model, initial_wrench)
         self.x = np.zeros(model.nx)
         self.force_ned = np.zeros(3)
+        self.position_innovation_m = 0.0  # how far the latest measurement moved the state
         self.reset(initial_state)
 
     def reset(self, state: np.ndarray) -> None:
@@ -101,6 +105,7 @@ class OpenLoopLag(_Propagator):
             lag = self._lag
             self.x[lag] = self.model.a[lag, lag] @ self.x[lag] + self.model.b[lag] @ wrench_command
         if measurement is not None:
+            self.position_innovation_m = float(np.linalg.norm(measurement[:3] - self.x[:3]))
             self.x[:NX] = measurement
         return self.x, self.force_ned
 
@@ -124,7 +129,14 @@ class KalmanEstimator(_Propagator):
         f = np.block([[model.a, model.e], [np.zeros((3, nx)), np.eye(3)]])
         self.measured = np.array(measured)
         self.c = np.eye(n)[self.measured]
-        self.yaw_row = int(np.flatnonzero(self.measured == 5)[0]) if 5 in measured else None
+        rows = {int(i): row for row, i in enumerate(self.measured)}
+        self.yaw_row = rows.get(5)
+        self.position_rows = [rows[i] for i in range(3) if i in rows]
+        # horizontal pairs to turn into the heading frame: measured, and of the whole (x̂, d̂)
+        self._measured_pairs = [
+            rows[i] for i in STATE_XY_PAIRS if i in rows and rows.get(i + 1) == rows[i] + 1
+        ]
+        self._state_pairs = (*STATE_XY_PAIRS, nx)
         sigmas = noise.measurement_sigmas()[self.measured]
         process = np.zeros(n)
         process[:NX] = 1e-6  # model error per step, kept small: d is where it should go
@@ -133,6 +145,7 @@ class KalmanEstimator(_Propagator):
         p = solve_discrete_are(f.T, self.c.T, np.diag(process), np.diag(sigmas**2))
         self.gain = p @ self.c.T @ np.linalg.inv(self.c @ p @ self.c.T + np.diag(sigmas**2))
         self.z = np.zeros(n)
+        self.position_innovation_m = 0.0  # |measured - predicted position| of the latest update
         self.reset(np.zeros(NX) if initial_state is None else initial_state)
 
     def reset(self, state: np.ndarray) -> None:
@@ -153,6 +166,9 @@ class KalmanEstimator(_Propagator):
             innovation = measurement[self.measured] - self.c @ z
             if self.yaw_row is not None:
                 innovation[self.yaw_row] = (innovation[self.yaw_row] + np.pi) % (2 * np.pi) - np.pi
-            z = z + self.gain @ innovation
+            self.position_innovation_m = float(np.linalg.norm(innovation[self.position_rows]))
+            heading = z[5]
+            innovation = turn_xy_pairs(innovation, self._measured_pairs, -heading)
+            z = z + turn_xy_pairs(self.gain @ innovation, self._state_pairs, heading)
         self.z = z
         return z[:nx], z[nx:]

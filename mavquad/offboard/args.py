@@ -122,5 +122,3 @@ def run_from_args(args) -> int:
 
 def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
-
-

@@ -25,13 +25,21 @@ opened again and the whole handshake runs again, and the mission is flown from t
 logged in --log DIR/restart-N (at most --max-restarts times; then exit 1).  The vehicle's
 state is judged on fresh telemetry only.
 
-SIGINT / SIGTERM: land from where the vehicle is, disarm, write the logs, exit 0; a second
-signal disarms at once (forced).  Before arming a signal just ends the program.
+SIGINT / SIGTERM: land from where the vehicle is, let it disarm, write the logs, exit 4
+(interrupted; summary.json measures the pattern up to the signal).  A second signal hurries the
+landing: the vehicle goes to the autopilot's own LAND.  Only SIGQUIT (Ctrl-\\), the documented
+emergency stop, disarms in flight (forced: the vehicle falls).  Before arming a signal just ends
+the program.
+
+The guard (`mavquad.guard`, limits in `ControllerConfig.guard`) checks every tick in flight.  A
+trip, and every error while the vehicle is armed, ends our commands and hands the vehicle to the
+autopilot: its hold mode (HOLD, AUTO.LOITER, LOITER), then its LAND, and waits for it to land and
+disarm itself (a disarm is asked for only on the ground).  A trip exits 3.
 
 Logs in --log DIR: flight.tlog (both directions), flight.csv (`FLIGHT_COLUMNS`, flushed every
 0.5 s), metrics.json (`mavquad report`) and summary.json (loop, latency and step statistics).
-Exit status: 0 flown (or interrupted and landed), 1 the vehicle refused or was lost, 2 bad
-input or no vehicle.
+Exit status: 0 flown, 1 the vehicle refused or was lost (or an error in flight: handed back),
+2 bad input or no vehicle, 3 the guard tripped (handed back), 4 interrupted by a signal (landed).
 """
 
 from __future__ import annotations
@@ -62,7 +70,7 @@ from mavquad.planning.trajectories import (
     mission,
 )
 
-EXIT_REFUSED, EXIT_USAGE = 1, 2
+EXIT_REFUSED, EXIT_USAGE, EXIT_GUARD, EXIT_INTERRUPTED = 1, 2, 3, 4
 PRESTREAM_S = 1.0  # setpoints stream this long before mode switch and arming (PX4: > 2 Hz, ~1 s)
 MODE_TIMEOUT_S = 5.0
 ARM_TIMEOUT_S = 3.5  # 8 tries (0.25 s, then every 0.5 s): on a link losing 20 % each way
@@ -74,15 +82,25 @@ EXTENDED_SYS_STATE_HZ = 5.0
 SUPERVISOR_PERIOD_S = 0.05
 TIMESYNC_PERIOD_S = 1.0
 
+HOLD_S = 1.0  # hand-back: time in the autopilot's hold mode to brake, before its LAND
+HANDBACK_LAND_TIMEOUT_S = 60.0  # for the autopilot to land and disarm (PX4 SIH: ~20 s)
 FORCE_DISARM = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in the air
 
 
 class FlightError(Exception):
     """A flight that cannot go on; `code` is the exit status."""
 
-    def __init__(self, message: str, code: int = EXIT_REFUSED):
+    def __init__(self, message: str, code: int = EXIT_REFUSED, hand_back: bool = True):
         super().__init__(message)
         self.code = code
+        self.hand_back = hand_back  # False: the vehicle is not ours to land (another pilot)
+
+
+class GuardTripped(FlightError):
+    """The guard found the flight outside its envelope."""
+
+    def __init__(self, reason: str):
+        super().__init__(f"guard tripped: {reason}", EXIT_GUARD)
 
 
 class Interrupted(Exception):
@@ -116,6 +134,10 @@ class Flight:
         self.signals = 0
         self.retakes_s: list[float] = []  # from a failsafe noticed to our mode again
         self.vehicle_restarted = False  # its time_boot_ms went back in flight
+        self.outcome = "flown"  # or "interrupted", "guard", "error"
+        self.outcome_reason: str | None = None
+        self.ended_at_s: float | None = None  # flight time of the interruption, trip or error
+        self.emergency_stop = False
         self._signalled = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
         self._loop_task: asyncio.Task | None = None
@@ -136,6 +158,7 @@ class Flight:
         running = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             running.add_signal_handler(sig, self._on_signal)
+        running.add_signal_handler(signal.SIGQUIT, self._on_emergency_stop)
         try:
             self._tasks.append(asyncio.create_task(self._heartbeats()))
             self._tasks.append(asyncio.create_task(self._timesync()))
@@ -147,17 +170,42 @@ class Flight:
             return 0
         except FlightError as exc:
             warn(f"error: {exc}")
+            self._ended("guard" if isinstance(exc, GuardTripped) else "error", str(exc))
+            if exc.hand_back:
+                await self._hand_back_if_armed()
             return exc.code
+        except Exception as exc:  # no exception escapes while the vehicle is armed
+            warn(f"error: {type(exc).__name__}: {exc}")
+            self._ended("error", f"{type(exc).__name__}: {exc}")
+            await self._hand_back_if_armed()
+            return EXIT_REFUSED
         finally:
-            for sig in (signal.SIGINT, signal.SIGTERM):
+            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGQUIT):
                 running.remove_signal_handler(sig)
             await self._close()
 
     def _on_signal(self) -> None:
         self.signals += 1
         self._signalled.set()
-        if self.signals == 1 and self.loop is not None and self.loop.flying:
-            warn("signal: landing (signal again to disarm at once)")
+        if self.loop is not None and self.loop.flying:
+            if self.signals == 1:
+                warn("signal: landing (again: the autopilot lands it; SIGQUIT: emergency stop)")
+            elif self.signals == 2:
+                warn("second signal: handing the landing to the autopilot")
+
+    def _on_emergency_stop(self) -> None:
+        """SIGQUIT: the documented emergency stop, a forced disarm wherever the vehicle is."""
+        self.emergency_stop = True
+        self._signalled.set()
+        warn("SIGQUIT: emergency stop, disarming now")
+
+    def _ended(self, outcome: str, reason: str | None) -> None:
+        """Note how and when (flight time) the flight ended, once: the first cause counts."""
+        if self.outcome != "flown":
+            return
+        self.outcome, self.outcome_reason = outcome, reason
+        if self.loop is not None and self.loop.flying:
+            self.ended_at_s = self.loop.flight_time_s
 
     async def _heartbeats(self) -> None:
         msg = self.link.mav.heartbeat_encode(
@@ -341,11 +389,17 @@ class Flight:
         confirmed_s = -math.inf  # when the latest such HEARTBEAT arrived
         while True:
             await self._supervise()
-            if self.signals >= 2:
-                warn("second signal: disarming now")
+            if self.emergency_stop:
+                self._ended("interrupted", "SIGQUIT: emergency stop")
+                loop.stop()
                 await self._disarm(force=True)
-                return 0
+                return EXIT_INTERRUPTED
+            if self.signals >= 2:
+                self._ended("interrupted", "signal")
+                await self._hand_back(hold=False)
+                return EXIT_INTERRUPTED
             if self.signals == 1 and not landing_now:
+                self._ended("interrupted", "signal")
                 here, heading = loop.position, telemetry.sample.state[5]
                 landing = landing_segment(here, self.home[2])
                 loop.replan(Sequence(here, [landing], heading))
@@ -356,17 +410,20 @@ class Flight:
                 continue  # judge the vehicle's state on fresh telemetry, not on a gap
             if telemetry.restarts:
                 self.vehicle_restarted = True
-                raise FlightError("the vehicle restarted (its time_boot_ms went back)")
+                raise FlightError(
+                    "the vehicle restarted (its time_boot_ms went back)", hand_back=False
+                )
             in_mode = self._in_mode()
             if seen_in_mode and not in_mode:
                 if not telemetry.armed and self._landing_at_ground():
                     warn("the vehicle disarmed itself at touchdown")
-                    return 0
+                    return EXIT_INTERRUPTED if self.signals else 0
                 # armed and not seen in our mode since telemetry came back: a failsafe of ours
                 recovered_s = loop.recovered_s
                 if not (telemetry.armed and recovered_s is not None and confirmed_s < recovered_s):
                     raise FlightError(
-                        f"the vehicle left {self.autopilot.mode_name} or disarmed: it has control"
+                        f"the vehicle left {self.autopilot.mode_name} or disarmed: it has control",
+                        hand_back=False,
                     )
                 await self._retake()
                 continue
@@ -375,7 +432,7 @@ class Flight:
             if self._landing_at_ground() and self._touched_down():
                 break
         await self._disarm(force=False, patience_s=LANDED_TIMEOUT_S)
-        return 0
+        return EXIT_INTERRUPTED if self.signals else 0
 
     def _in_mode(self) -> bool:
         """The latest HEARTBEAT shows the vehicle armed in our offboard mode."""
@@ -436,9 +493,49 @@ class Flight:
     async def _command(self, command: int, params, timeout_s: float) -> int | None:
         return await command_long(self.link, self.telemetry, command, params, timeout_s)
 
+    async def _hand_back_if_armed(self) -> None:
+        """After an error: if the vehicle may still be armed, hand it to the autopilot."""
+        if self.autopilot is None or self.link is None:
+            return
+        if self.telemetry.heartbeat is not None and not self.telemetry.armed:
+            return
+        try:
+            await self._hand_back(hold=True)
+        except Exception as exc:  # the last resort must not raise past the landing either
+            warn(f"error while handing back: {type(exc).__name__}: {exc}")
+
+    async def _hand_back(self, hold: bool) -> None:
+        """Stop commanding; the autopilot's hold mode (if hold) to brake, then its LAND; wait
+        for it to land and disarm itself (a disarm is asked for on the ground only)."""
+        if self.loop is not None:
+            self.loop.stop()
+        ap, telemetry = self.autopilot, self.telemetry
+        modes = [(ap.hold_name, ap.hold_params)] if hold else []
+        for name, params in [*modes, (ap.land_name, ap.land_params)]:
+            result = await self._command(
+                mavlink2.MAV_CMD_DO_SET_MODE,
+                (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *params),
+                MODE_TIMEOUT_S,
+            )
+            warn(f"handing back: {name}: {result_name(result)}")
+            if name == ap.hold_name and result == mavlink2.MAV_RESULT_ACCEPTED:
+                await asyncio.sleep(HOLD_S)
+        deadline = time.monotonic() + HANDBACK_LAND_TIMEOUT_S
+        while telemetry.armed and time.monotonic() < deadline:
+            await asyncio.sleep(SUPERVISOR_PERIOD_S)
+        if not telemetry.armed:
+            warn("the autopilot landed and disarmed the vehicle")
+            return
+        if self.home is not None and telemetry.on_ground(self.home[2]):
+            await self._disarm(force=False, patience_s=LANDED_TIMEOUT_S)
+            return
+        warn(f"the vehicle is still armed {HANDBACK_LAND_TIMEOUT_S:g} s after the hand-back")
+
     async def _supervise(self) -> None:
         """Wait one supervisor period; raise what the control loop died of, if it did."""
         await asyncio.sleep(SUPERVISOR_PERIOD_S)
+        if self.loop.trip is not None:
+            raise GuardTripped(self.loop.trip)
         if self._loop_task.done():
             self._loop_task.result()
             raise FlightError("the control loop stopped")

@@ -1,6 +1,8 @@
-"""The offboard control loop: each tick estimates, looks up the reference, solves and sends.
+"""The offboard control loop: drives the one control tick (`mavquad.tick.ControlTick`) on
+MAVLink samples and sends its command.
 
-The order of operations is `mavquad.sim.runner.fly`'s; what differs is where time comes from.
+The tick is the in-process runner's (`mavquad.sim.runner.fly`); what differs is where samples and
+time come from.
 Real time: tick k is due at t0 + k / rate on time.monotonic(), so the loop never drifts; t0
 follows the telemetry's phase (a first-order phase lock, by a fraction of a millisecond a tick)
 so that samples arrive when ticks are due.  A tick runs the moment its sample arrives (so a
@@ -24,6 +26,10 @@ predicted with the commands sent since to the tick this tick's setpoint acts at,
 the vehicle would fly the plan that much late.  The supervisor sets `delay_s` (TIMESYNC or an
 override); in lockstep it is 0, the vehicle waits for the setpoint.  The log pairs each sample
 with the reference at the tick it was taken at, so a delay does not show up as an error.
+
+The guard (`mavquad.guard`) checks every tick once the plan has started; at its first trip the
+loop stops commanding and ends, with the reason in `trip`: the supervisor hands the vehicle to
+the autopilot.
 """
 
 from __future__ import annotations
@@ -44,10 +50,12 @@ from mavquad.core.dynamics import hover_wrench
 from mavquad.core.mixer import Mixer
 from mavquad.core.vehicle import Vehicle
 from mavquad.estimation.delay import DelayCompensator
+from mavquad.guard import Guard
 from mavquad.mavlink.telemetry import STALE_S, Sample, Telemetry
 from mavquad.offboard.outputs import Output
 from mavquad.offboard.recorder import CsvRecorder
-from mavquad.planning.flatness import Reference, flat_reference
+from mavquad.planning.flatness import flat_reference
+from mavquad.tick import ControlTick, Plan
 
 # appended to LOG_COLUMNS: how late the tick started (real time: against its phase-locked time,
 # negative when its sample came early; lockstep: after its sample arrived); the
@@ -63,18 +71,6 @@ PHASE_GAIN = 0.05  # share of the phase error corrected per tick (a ~20-tick tim
 
 def warn(text: str) -> None:
     print(f"mavquad: {text}", file=sys.stderr, flush=True)
-
-
-@dataclass
-class Plan:
-    """A trajectory, its flat reference on the loop's grid, and the tick its clock starts at."""
-
-    trajectory: object
-    reference: Reference
-    start_tick: int | None = None  # None: not started, hold the first sample
-
-    def index(self, k: int) -> int:
-        return 0 if self.start_tick is None else max(0, k - self.start_tick)
 
 
 @dataclass
@@ -112,8 +108,8 @@ class ControlLoop:
             vehicle.motor_thrust_max_n
         )
         self.stats = LoopStats()
-        self.plan = self._plan(trajectory)
-        self.ref_state = self.plan.reference.state[0]
+        plan = self._plan(trajectory)
+        self.ref_state = plan.reference.state[0]
         self.sent = 0  # setpoints sent, before and after `start`
         self.delay_s = 0.0  # round-trip delay to compensate (real time), set by the supervisor
         self._t0 = time.monotonic()  # real time: when tick 0 was due (phase-locked)
@@ -124,6 +120,9 @@ class ControlLoop:
             self.hover,
             math.ceil(STALE_S / self.period_s),  # staler than that is not flown on
         )
+        self.guard = Guard(config.guard, math.radians(config.tilt_max_deg), self.period_s)
+        self.tick = ControlTick(controller, self.estimator, plan, None)  # guarded from `start`
+        self.trip: str | None = None  # the guard's reason, once it tripped
         self._force = np.zeros(3)
         self._k = -1
         self._first_tick = 0  # of the flight, set by `start`
@@ -139,18 +138,23 @@ class ControlLoop:
         """Start the plan's clock at the next tick, from a fresh estimate of the latest sample."""
         self._restart_estimator(self.telemetry.sample)
         self.plan.start_tick = self._first_tick = self._k + 1
+        self.tick.guard = self.guard
         self.stats.started_s = time.monotonic()
 
     def replan(self, trajectory) -> None:
         """Fly trajectory from the next tick on (its t = 0), e.g. a landing from here."""
         plan = self._plan(trajectory)
         plan.start_tick = self._k + 1
-        self.plan = plan
+        self.tick.plan = plan
 
     def stop(self) -> None:
         self._stopped = True
         if self.stats.started_s is not None and self.stats.ended_s is None:
             self.stats.ended_s = time.monotonic()
+
+    @property
+    def plan(self) -> Plan:
+        return self.tick.plan
 
     @property
     def delay_ticks(self) -> int:
@@ -283,23 +287,22 @@ class ControlLoop:
         fresh = sample.seq != self._seq
         self._seq = sample.seq
         self._sample_k = min(self._taken_at(sample), self._k)  # not after now, whatever delay_s
-        uplink = self.uplink_ticks
-        x_hat, self._force = self.estimator.update(
-            sample.state if fresh else None, self._sample_k, self._k, uplink
+        result = self.tick(
+            sample.state if fresh else None, self._sample_k, self._k, self.uplink_ticks
         )
-        ref_state, ref_wrench, ref_rate = self.plan.reference.window(
-            self.plan.index(self._k + uplink), self.window, self._force
-        )
-        self.ref_state = ref_state[0]
-        out = self.controller.command(x_hat, ref_state, ref_wrench, ref_rate)
-        if out.info.get("status") == "interrupted":
-            # OSQP's Ctrl-C listener swallowed a SIGINT that arrived during the solve: pass it on
-            signal.raise_signal(signal.SIGINT)
-        self.output.send(out, time_us)
-        self.sent += 1
-        self.estimator.sent(self._k, out.wrench)
+        self._force, self.ref_state, out = result.force_ned, result.ref_state, result.output
+        if out is not None:
+            if out.info.get("status") == "interrupted":
+                # OSQP's Ctrl-C listener swallowed a SIGINT that arrived during the solve: pass it
+                signal.raise_signal(signal.SIGINT)
+            self.output.send(out, time_us)
+            self.sent += 1
         latency_s = time.monotonic() - sample.arrival_s if fresh else math.nan
         self._log(sample, out, cpu_s, late_s, latency_s)
+        if result.trip is not None:
+            self.trip = result.trip
+            warn(f"guard: {result.trip}: handing the vehicle to the autopilot")
+            self.stop()
 
     def _blind(self, time_us: int) -> None:
         """Stale telemetry: send the safe command; warn once per episode."""

@@ -85,6 +85,10 @@ class Autopilot:
     custom_mode: int  # HEARTBEAT custom_mode while in that mode
     arm_first: bool  # arm, then switch mode (else switch, then arm)
     attitude_p: dict[str, float]  # attitude P gain parameters (roll, pitch, yaw) and defaults
+    hold_name: str  # the autopilot's own position hold, to brake in when it takes over
+    hold_params: tuple[float, float]  # DO_SET_MODE param2, param3
+    land_name: str  # and its own landing, which disarms at touchdown
+    land_params: tuple[float, float]
 
 
 AUTOPILOTS = {
@@ -96,12 +100,36 @@ AUTOPILOTS = {
         1,
         True,
         PX4_ATTITUDE_P,  # mavquad-sitl's
+        "HOLD",
+        (2, 0),
+        "LAND",
+        (3, 0),
     ),
     mavlink2.MAV_AUTOPILOT_PX4: Autopilot(
-        "px4", "rates", "OFFBOARD", (6, 0), 6 << 16, False, PX4_ATTITUDE_P
+        "px4",
+        "rates",
+        "OFFBOARD",
+        (6, 0),
+        6 << 16,
+        False,
+        PX4_ATTITUDE_P,
+        "AUTO.LOITER",
+        (4, 3),
+        "AUTO.LAND",
+        (4, 6),
     ),
     mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA: Autopilot(
-        "ardupilot", "rates", "GUIDED_NOGPS", (20, 0), 20, False, ARDUPILOT_ATTITUDE_P
+        "ardupilot",
+        "rates",
+        "GUIDED_NOGPS",
+        (20, 0),
+        20,
+        False,
+        ARDUPILOT_ATTITUDE_P,
+        "LOITER",
+        (5, 0),
+        "LAND",
+        (9, 0),
     ),
 }
 

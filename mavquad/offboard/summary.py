@@ -43,6 +43,10 @@ def summarize(flight, log_dir: Path) -> str:
         "signed": flight.link.signing,
         "delay": _delay_summary(flight),
         "retakes_s": flight.retakes_s,
+        "outcome": flight.outcome,  # flown, interrupted, guard, error
+        "outcome_reason": flight.outcome_reason,
+        "ended_at_s": flight.ended_at_s,  # flight time of the interruption, trip or error
+        "phases": _phases(flight.mission, flight.ended_at_s),
     }
     lines = [
         f"flew {args.trajectory} with {args.controller} over {flight.output_name} "
@@ -55,7 +59,13 @@ def summarize(flight, log_dir: Path) -> str:
         f"y {metrics['rmse_axis_m']['y']:.3f}, z {metrics['rmse_axis_m']['z']:.3f}), "
         f"max error {metrics['max_error_m']:.3f} m, max tilt {metrics['max_tilt_deg']:.1f} deg",
     ]
-    summary["pattern"] = _pattern_metrics(log, flight.mission)
+    if flight.outcome != "flown":
+        lines.insert(
+            0,
+            f"not flown to the end: {flight.outcome} at {flight.ended_at_s or 0:.1f} s"
+            f" ({flight.outcome_reason})",
+        )
+    summary["pattern"] = _pattern_metrics(log, summary["phases"].get("pattern"))
     pattern = summary["pattern"]
     lines.append(
         f"{args.trajectory} alone (take-off and landing left out): RMSE "
@@ -117,13 +127,33 @@ def _step_metrics(log, span_s: tuple[float, float]) -> dict:
     return flight_metrics(_part(log, span_s), step_axes=("x", "y", "z"))["step"]
 
 
-def _pattern_metrics(log, mission) -> dict:
+def _phases(mission, ended_at_s: float | None) -> dict:
+    """Flight-time spans (s) of take-off, pattern and landing as planned, each cut at the end
+    (interruption, trip, error) if the flight ended early; a phase never reached is absent."""
+    spans = {
+        "takeoff": mission.span_s("takeoff"),
+        "pattern": (mission.span_s("takeoff")[1], mission.span_s("landing")[0]),
+        "landing": mission.span_s("landing"),
+    }
+    if ended_at_s is None:
+        return {name: list(span) for name, span in spans.items()}
+    return {
+        name: [start, min(end, ended_at_s)]
+        for name, (start, end) in spans.items()
+        if start < ended_at_s
+    }
+
+
+def _pattern_metrics(log, span_s) -> dict:
     """Tracking over the flown pattern alone: from the end of the take-off to the start of the
-    landing. The landing's reference ends below the ground and the vehicle stops on it, and how
-    long it sits there before the disarm depends on the vehicle's land detector, not on control."""
-    span_s = (mission.span_s("takeoff")[1], mission.span_s("landing")[0])
-    metrics = flight_metrics(_part(log, span_s))
+    landing (or the flight's early end). The landing's reference ends below the ground and the
+    vehicle stops on it, and how long it sits there before the disarm depends on the vehicle's
+    land detector, not on control."""
     keys = ("rmse_m", "rmse_axis_m", "max_error_m", "max_tilt_deg")
+    part = None if span_s is None else _part(log, span_s)
+    if part is None or not len(part["t"]):
+        return {"span_s": span_s, **dict.fromkeys(keys)}
+    metrics = flight_metrics(part)
     return {"span_s": list(span_s), **{key: metrics[key] for key in keys}}
 
 

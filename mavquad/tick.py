@@ -1,0 +1,89 @@
+"""One control tick, the same object for the in-process runner and for `mavquad fly`.
+
+estimate -> reference window -> controller (in the reference's heading frame) -> guard.  Where
+measurements and time come from is the caller's: `mavquad.sim.runner` on simulated time,
+`mavquad.offboard.loop` on MAVLink samples.  Ticks count control periods on the caller's clock;
+a measurement is placed at the tick it was taken at, and the command acts uplink_ticks later
+(`mavquad.estimation.delay.DelayCompensator`).
+
+Heading invariance: the controllers' hover model is linearized at yaw 0, so the estimate and the
+reference window are turned into the heading frame of the reference's first sample before the
+controller sees them (`mavquad.core.frames.to_heading_frame`), and the predicted state back.  One
+QP, built once, then serves any heading and a reference whose yaw turns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mavquad.control.common import ControlOutput
+from mavquad.core.frames import from_heading_frame, to_heading_frame
+from mavquad.estimation.delay import DelayCompensator
+from mavquad.guard import Guard
+from mavquad.planning.flatness import Reference
+
+
+@dataclass
+class Plan:
+    """A trajectory, its flat reference on the tick grid, and the tick its clock starts at."""
+
+    trajectory: object
+    reference: Reference
+    start_tick: int | None = None  # None: not started, hold the first sample
+
+    def index(self, k: int) -> int:
+        """The reference sample of tick k."""
+        return 0 if self.start_tick is None else max(0, k - self.start_tick)
+
+
+@dataclass
+class TickResult:
+    """What one tick decided: the command, the estimate and reference it answered, the guard."""
+
+    output: ControlOutput | None  # None when the estimate was not fit to control on
+    state: np.ndarray  # the estimate at the tick the command acts at (model state, NED)
+    force_ned: np.ndarray  # the external-force estimate
+    ref_state: np.ndarray  # the reference (12,) at that tick
+    trip: str | None  # why the guard tripped on this tick, or None
+
+
+def command_in_heading_frame(controller, state, ref_state, ref_wrench, ref_wrench_rate):
+    """controller.command with state and reference in the heading frame of ref_state[0]."""
+    heading = float(ref_state[0, 5])
+    out = controller.command(
+        to_heading_frame(state, heading),
+        to_heading_frame(ref_state, heading),
+        ref_wrench,
+        ref_wrench_rate,
+    )
+    if out.predicted_state is not None:
+        out.predicted_state = from_heading_frame(out.predicted_state, heading)
+    return out
+
+
+class ControlTick:
+    """estimate -> reference window -> controller -> guard, for one tick at a time."""
+
+    def __init__(self, controller, estimator: DelayCompensator, plan: Plan, guard: Guard | None):
+        self.controller, self.estimator, self.plan, self.guard = controller, estimator, plan, guard
+        self.window = controller.horizon + 1  # reference samples per tick
+
+    def __call__(
+        self, measurement, measured_tick: int, now_tick: int, uplink_ticks: int = 0
+    ) -> TickResult:
+        """The command for now_tick, after a measurement of measured_tick (None: none new)."""
+        state, force = self.estimator.update(measurement, measured_tick, now_tick, uplink_ticks)
+        acting = self.plan.index(now_tick + uplink_ticks)
+        guard = self.guard
+        if guard is not None:
+            filtered = self.estimator.estimator
+            jump_m = filtered.position_innovation_m if measurement is not None else 0.0
+            if trip := guard.check_estimate(state, force, jump_m):
+                return TickResult(None, state, force, self.plan.reference.state_at(acting), trip)
+        ref_state, ref_wrench, ref_rate = self.plan.reference.window(acting, self.window, force)
+        out = command_in_heading_frame(self.controller, state, ref_state, ref_wrench, ref_rate)
+        self.estimator.sent(now_tick, out.wrench)
+        trip = guard.check_flight(state, ref_state[0], out) if guard is not None else None
+        return TickResult(out, state, force, ref_state[0], trip)
