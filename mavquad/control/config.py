@@ -39,7 +39,7 @@ class ControllerConfig:
     noise: NoiseLevels = field(default_factory=NoiseLevels)
     measured: tuple[int, ...] = MEASURED_ALL
     yaw_return_s: float | None = 2.0
-    guard: GuardLimits = field(default_factory=GuardLimits)
+    guard: GuardLimits | None = field(default_factory=GuardLimits)  # None: unguarded
 
     def __post_init__(self):
         if self.controller not in (*CONTROLLERS, "openloop"):

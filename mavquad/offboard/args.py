@@ -11,6 +11,7 @@ from pathlib import Path
 
 from mavquad.control.config import CONTROLLERS, ControllerConfig
 from mavquad.core.vehicle import load_vehicle
+from mavquad.guard import GuardLimits
 from mavquad.mavlink.signing import load_key
 from mavquad.offboard.flight import Flight
 from mavquad.offboard.loop import warn
@@ -64,6 +65,26 @@ def add_arguments(parser) -> None:
         default=1,
         help="times a restarted vehicle is taken over again: handshake, then the mission anew",
     )
+    guard = GuardLimits()
+    parser.add_argument(
+        "--guard-position-error-m",
+        type=float,
+        default=guard.position_error_m,
+        help="guard: hand the vehicle back when the position error exceeds this for "
+        f"{guard.position_error_s:g} s (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--guard-tilt-margin-deg",
+        type=float,
+        default=guard.tilt_margin_deg,
+        help="guard: hand back at a tilt this far beyond the controller's limit "
+        "(default: %(default)s)",
+    )
+    parser.add_argument(
+        "--no-guard",
+        action="store_true",
+        help="fly without the flight-envelope guard (a diverging flight is not stopped)",
+    )
     parser.add_argument(
         "--signing-key",
         help="MAVLink 2 signing key file (32 bytes or 64 hex digits, mode 600): sign all we "
@@ -93,7 +114,13 @@ def run_from_args(args) -> int:
         raise ValueError("--max-restarts must be >= 0")
     signing_key = load_key(args.signing_key) if args.signing_key else None
     vehicle = load_vehicle(args.vehicle)
-    config = ControllerConfig(controller=args.controller, rate_hz=args.rate_hz)
+    guard = None
+    if not args.no_guard:
+        guard = GuardLimits(
+            position_error_m=args.guard_position_error_m,
+            tilt_margin_deg=args.guard_tilt_margin_deg,
+        )
+    config = ControllerConfig(controller=args.controller, rate_hz=args.rate_hz, guard=guard)
     pattern = pattern_segments(args.trajectory, vehicle, config, args.duration)
     log_dir = Path(args.log or time.strftime("logs/fly-%Y%m%d-%H%M%S"))
     log_dir.mkdir(parents=True, exist_ok=True)

@@ -120,7 +120,9 @@ class ControlLoop:
             self.hover,
             math.ceil(STALE_S / self.period_s),  # staler than that is not flown on
         )
-        self.guard = Guard(config.guard, math.radians(config.tilt_max_deg), self.period_s)
+        self.guard = None
+        if config.guard is not None:
+            self.guard = Guard(config.guard, math.radians(config.tilt_max_deg), self.period_s)
         self.tick = ControlTick(controller, self.estimator, plan, None)  # guarded from `start`
         self.trip: str | None = None  # the guard's reason, once it tripped
         self._force = np.zeros(3)
