@@ -9,6 +9,7 @@ or in lockstep.  The controller runs as a subprocess, as a user would start it.
 from __future__ import annotations
 
 import json
+import math
 import select
 import signal
 import socket
@@ -32,6 +33,7 @@ from mavquad.sim.physics import Plant
 
 ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
 EXTERNAL = 1  # PROTOCOL.md: generic custom_mode in which actuator setpoints are applied
+HOLD = 2  # the one in which it holds by itself (here: hover thrust, level)
 LAND = 3  # and the one in which the autopilot lands by itself, then disarms
 FLY_TIMEOUT_S = 40.0
 LOCKSTEP_TIMEOUT_S = 1.0  # PROTOCOL.md: the vehicle advances anyway after this
@@ -40,7 +42,7 @@ LOCKSTEP_TIMEOUT_S = 1.0  # PROTOCOL.md: the vehicle advances anyway after this
 class FakeAutopilot(threading.Thread):
     """A generic-profile autopilot on an ephemeral UDP port; it answers whoever sends to it."""
 
-    def __init__(self, arm_result=ACCEPTED, lockstep=False, pause_after_arm=None):
+    def __init__(self, arm_result=ACCEPTED, lockstep=False, pause_after_arm=None, nan_after_s=None):
         super().__init__(daemon=True)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
@@ -52,6 +54,7 @@ class FakeAutopilot(threading.Thread):
         self.period_s = 0.01
         self.arm_result, self.lockstep = arm_result, lockstep
         self.pause_after_arm = pause_after_arm  # (after s, for s): telemetry stops meanwhile
+        self.nan_after_s = nan_after_s  # s after arming: the position it reports turns NaN
         self.armed = False
         self.armed_at: float | None = None
         self.mode = 0
@@ -112,6 +115,8 @@ class FakeAutopilot(threading.Thread):
             thrusts = np.clip(
                 self.mixer.rotor_thrusts(wrench), self.mixer.thrust_min_n, self.mixer.thrust_max_n
             )
+        elif self.armed and self.mode == HOLD:
+            thrusts = np.full(4, self.vehicle.weight_n / 4)
         elif self.armed and self.mode == LAND:  # sink on 90 % of the weight, disarm on the ground
             thrusts = np.full(4, 0.9 * self.vehicle.weight_n / 4)
             if self.plant.on_ground and self.plant.x[8] == 0.0:
@@ -122,7 +127,10 @@ class FakeAutopilot(threading.Thread):
 
     def telemetry(self) -> None:
         ms = self.tick * 10
-        x = self.plant.x
+        x = list(self.plant.x)
+        since_arming = None if self.armed_at is None else time.monotonic() - self.armed_at
+        if self.nan_after_s is not None and since_arming is not None:
+            x[0] = math.nan if since_arming > self.nan_after_s else x[0]
         self.send(self.mav.attitude_encode(ms, *x[3:6], *x[9:12]))
         self.send(self.mav.local_position_ned_encode(ms, *x[0:3], *x[6:9]))
         if self.tick % 20 == 0:
@@ -321,6 +329,21 @@ def test_second_signal_hands_the_landing_to_the_autopilot(tmp_path):
     assert code == 4, err
     assert modes[-1] == LAND
     assert "handing back: LAND: MAV_RESULT_ACCEPTED" in err
+
+
+def test_telemetry_that_turns_nan_trips_the_guard_and_lands(tmp_path):
+    with FakeAutopilot(nan_after_s=3.0) as fake:
+        code, out, err = finish(fly(fake.port, "--duration", "10", log_dir=tmp_path))
+        modes = [m.param2 for _, m in fake.messages("COMMAND_LONG") if m.command == 176]
+        assert_landed_and_disarmed(fake, x=fake.plant.x[0], y=fake.plant.x[1])
+        assert not _disarms(fake)
+    assert code == 3, err
+    assert "guard tripped: the state estimate is not finite" in err
+    assert "Traceback" not in err
+    assert modes[-2:] == [HOLD, LAND]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["outcome"] == "guard"
+    assert 2.5 < summary["ended_at_s"] < 3.5
 
 
 def test_sigquit_is_the_emergency_stop(tmp_path):
