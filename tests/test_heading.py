@@ -1,16 +1,22 @@
 """Heading invariance: the step and the helix flown from any start heading, and references whose
-yaw moves, track as the north-facing case does (in process, through `mavquad.tick`)."""
+yaw moves, track as the north-facing case does: in process, through `mavquad.tick`, and over
+MAVLink against `mavquad-sitl` in lockstep."""
 
+import json
 import math
 import random
+import subprocess
 
 import numpy as np
 import pytest
+from test_integration import fly_command, start_sitl
 
+from mavquad.analysis.flightlog import read_csv
 from mavquad.analysis.metrics import flight_metrics
 from mavquad.control.config import ControllerConfig
 from mavquad.core.frames import paper_to_ned, turn_xy_pairs
 from mavquad.core.vehicle import load_vehicle
+from mavquad.loopback import free_udp_port, stop
 from mavquad.planning.heading import NoseAlongPath, Spinning, Turned
 from mavquad.planning.paper import step_trajectory
 from mavquad.planning.trajectories import HELIX_PERIOD_S, Helix, Hover, Segment, Sequence
@@ -100,3 +106,44 @@ def test_references_whose_yaw_moves_track_as_the_plain_helix(north, label, patte
     assert np.max(np.abs(np.angle(np.exp(1j * (log["yaw"] - log["yaw_ref"]))))) < 0.05, label
     rmse = flight_metrics(log, rmse_after_s=8.0)["rmse_m"]
     assert rmse <= 2 * north["helix"]["rmse_m"], label
+
+
+def _fly_over_mavlink(tmp_path, heading_deg: float) -> dict:
+    """mavquad-sitl armed at heading_deg and `mavquad fly --lockstep --trajectory step
+    --pattern-frame heading`: the step metrics per axis in the heading frame."""
+    port = free_udp_port()
+    log_dir = tmp_path / f"yaw{heading_deg:g}"
+    sitl = start_sitl(port, "generic", True, None, "--start-yaw-deg", str(heading_deg))
+    try:
+        done = subprocess.run(
+            fly_command(port, log_dir, "step", True, "--pattern-frame", "heading"),
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=False,
+        )
+    finally:
+        stop(sitl)
+    assert done.returncode == 0, done.stderr[-3000:]
+    log = read_csv(log_dir / "flight.csv")
+    heading = math.radians(heading_deg)
+    for names in (("x", "y"), ("x_ref", "y_ref")):
+        xy = turn_xy_pairs(np.column_stack([log[n] for n in names]), (0,), -heading)
+        log[names[0]], log[names[1]] = xy[:, 0], xy[:, 1]
+    start_s, end_s = json.loads((log_dir / "summary.json").read_text())["phases"]["pattern"]
+    inside = (log["t"] >= start_s) & (log["t"] < end_s)
+    return flight_metrics({k: v[inside] for k, v in log.items()}, step_axes=("x", "y", "z"))["step"]
+
+
+@pytest.fixture(scope="module")
+def north_over_mavlink(tmp_path_factory):
+    return _fly_over_mavlink(tmp_path_factory.mktemp("north"), 0.0)
+
+
+@pytest.mark.parametrize("heading_deg", HEADINGS_DEG[1:])
+def test_step_over_mavlink_at_any_heading_matches_north(north_over_mavlink, tmp_path, heading_deg):
+    metrics = _fly_over_mavlink(tmp_path, heading_deg)
+    for axis, m in metrics.items():
+        ref = north_over_mavlink[axis]
+        assert m["overshoot_pct"] == pytest.approx(ref["overshoot_pct"], abs=0.1), axis
+        assert m["settle_s"] == pytest.approx(ref["settle_s"], abs=0.010), axis

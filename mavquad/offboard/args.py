@@ -65,6 +65,13 @@ def add_arguments(parser) -> None:
         default=1,
         help="times a restarted vehicle is taken over again: handshake, then the mission anew",
     )
+    parser.add_argument(
+        "--pattern-frame",
+        choices=("ned", "heading"),
+        default="ned",
+        help="the pattern's axes: north-east-down, or turned to the vehicle's heading at take-off "
+        "(x forward, y right) (default: %(default)s)",
+    )
     guard = GuardLimits()
     parser.add_argument(
         "--guard-position-error-m",

@@ -63,6 +63,7 @@ from mavquad.mavlink.telemetry import AUTOPILOT_COMPONENT, ONBOARD_COMPONENT, Te
 from mavquad.offboard.loop import FLIGHT_COLUMNS, ControlLoop, warn
 from mavquad.offboard.outputs import Autopilot, autopilot_for, make_output
 from mavquad.offboard.recorder import CsvRecorder
+from mavquad.planning.heading import turned_pattern
 from mavquad.planning.trajectories import (
     LANDING_BELOW_M,
     Sequence,
@@ -293,7 +294,9 @@ class Flight:
         self.config = config = replace(
             self.config, floor_altitude_m=-(self.home[2] + LANDING_BELOW_M)
         )
-        self.mission = mission(self.pattern, self.home, first.state[5], args.takeoff_altitude_m)
+        heading = first.state[5]
+        pattern = turned_pattern(self.pattern, heading) if args.pattern_frame == "heading" else None
+        self.mission = mission(pattern or self.pattern, self.home, heading, args.takeoff_altitude_m)
         attitude_p = args.attitude_p
         if self.output_name == "attitude" and attitude_p is None:
             attitude_p = await self._before_take_off(self._read_attitude_p())
