@@ -22,6 +22,7 @@ from mavquad.core.vehicle import load_vehicle
 from mavquad.mavlink.telemetry import LANDED_HOLD_S, STALE_S, Telemetry
 from mavquad.offboard.outputs import autopilot_for, make_output
 from mavquad.offboard.recorder import FLUSH_PERIOD_S, CsvRecorder
+from mavquad.planning.missions import pattern_segments
 from mavquad.planning.trajectories import (
     LANDING_BELOW_M,
     Helix,
@@ -31,7 +32,6 @@ from mavquad.planning.trajectories import (
     Waypoints,
     eased_time,
     mission,
-    pattern_segments,
 )
 from sitl.autopilot import AttitudeController, gains_for_vehicle
 

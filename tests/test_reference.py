@@ -1,5 +1,5 @@
 """Trajectories and flatness: derivatives are consistent, the flat reference satisfies the
-model's kinematics, and the shaped step stays within the limits it was shaped for."""
+model's kinematics, and a move shaped to the limits stays within them and no further."""
 
 import math
 
@@ -8,13 +8,15 @@ import pytest
 
 from mavquad.core.frames import euler_rate_matrix
 from mavquad.core.vehicle import load_vehicle
-from mavquad.planning.flatness import fastest_feasible_duration, flat_reference, reference_margins
+from mavquad.planning.feasibility import ROTOR_SHARE_MAX, Limits, demand, fastest_feasible_duration
+from mavquad.planning.flatness import flat_reference
 from mavquad.planning.trajectories import (
     FigureEight,
     Helix,
     SCurveProfile,
     SmoothMove,
     Waypoints,
+    rest_to_rest_duration_s,
     smoothstep7,
 )
 
@@ -81,24 +83,53 @@ def test_coordinated_yaw_avoids_yaw_torque():
 
 
 def test_shaped_step_stays_within_its_limits():
-    tilt = math.radians(42)
-    duration = fastest_feasible_duration(VEHICLE, np.zeros(3), [1, 1, -1], tilt, SCurveProfile())
+    limits = Limits(math.radians(42))
+    duration = fastest_feasible_duration(VEHICLE, np.zeros(3), [1, 1, -1], limits, SCurveProfile())
     ref = flat_reference(
         VEHICLE, SmoothMove([0, 0, 0], [1, 1, -1], duration, profile=SCurveProfile()), T
     )
-    max_tilt, rotor_max, rotor_min = reference_margins(VEHICLE, ref)
-    assert max_tilt <= tilt + 1e-3 and rotor_max <= 0.95 and rotor_min > 0
+    need = demand(VEHICLE, ref)
+    assert need.tilt_rad.max() <= limits.tilt_max_rad + 1e-3
+    assert need.rotor_share_max.max() <= ROTOR_SHARE_MAX
+    assert need.rotor_share_min.min() >= limits.rotor_share_min(VEHICLE)
     faster = flat_reference(
         VEHICLE, SmoothMove([0, 0, 0], [1, 1, -1], 0.9 * duration, profile=SCurveProfile()), T
     )
-    assert reference_margins(VEHICLE, faster)[0] > tilt  # and it is the shortest that does
+    assert demand(VEHICLE, faster).tilt_rad.max() > limits.tilt_max_rad  # and is the shortest
 
 
-def test_waypoint_file(tmp_path):
-    path = tmp_path / "w.toml"
-    path.write_text("points_ned = [[0, 0, -1], [2, 0, -1]]\nspeed_mps = 2.0\n")
-    wp = Waypoints.from_file(path)
-    np.testing.assert_allclose(wp.sample(np.array([wp.duration_s])).pos[0], [2, 0, -1])
-    path.write_text("points = 1")
-    with pytest.raises(ValueError, match="missing points_ned"):
-        Waypoints.from_file(path)
+def test_a_climb_shaped_to_the_rotors_uses_them_up_to_a_limit():
+    """Straight up, tilt is no limit: the rotors are, and the shaped climb meets one of theirs
+    (here the lowest share, slowing the climb, before the highest, starting it)."""
+    limits = Limits(math.radians(42))
+    duration = fastest_feasible_duration(VEHICLE, np.zeros(3), [0, 0, -2], limits)
+    need = demand(VEHICLE, flat_reference(VEHICLE, SmoothMove([0, 0, 0], [0, 0, -2], duration), T))
+    room_above = ROTOR_SHARE_MAX - need.rotor_share_max.max()
+    room_below = need.rotor_share_min.min() - limits.rotor_share_min(VEHICLE)
+    assert need.tilt_rad.max() < 1e-6 and room_above >= 0 and room_below >= -1e-9
+    assert min(room_above, room_below) == pytest.approx(0, abs=1e-5)
+
+
+def test_drag_counts_against_the_tilt():
+    """At a steady 10 m/s north the reference itself is level; the drag it meets is not."""
+    cruise = SmoothMove([0, 0, 0], [1000, 0, 0], rest_to_rest_duration_s(1000, 10))
+    halfway = cruise.duration_s / 2  # peak speed, no acceleration
+    ref = flat_reference(VEHICLE, cruise, np.array([halfway, halfway + 1e-3]), None)
+    assert ref.state[0, 6] == pytest.approx(10) and ref.state[0, 4] == pytest.approx(0, abs=1e-6)
+    drag_n = VEHICLE.drag_factor_kg_per_m * 10**2
+    assert demand(VEHICLE, ref).tilt_rad[0] == pytest.approx(
+        math.atan2(drag_n, VEHICLE.weight_n), rel=1e-3
+    )
+    # speeding up, drag adds to the tilt the acceleration takes; slowing down, it takes away
+    move = SmoothMove([0, 0, 0], [10, 0, 0], 3.0)
+    ref = flat_reference(VEHICLE, move, np.array([0.75, 0.7501, 2.25, 2.2501]), None)
+    with_drag, without = demand(VEHICLE, ref).tilt_rad, np.abs(ref.state[:, 4])
+    assert with_drag[0] > without[0] + 0.01 and with_drag[2] < without[2] - 0.01
+
+
+def test_rotor_shares_include_the_roll_and_pitch_torques():
+    """Tilting 40° and back within half a second takes torque: one rotor far past the
+    collective's share."""
+    ref = flat_reference(VEHICLE, SmoothMove([0, 0, 0], [0.3, 0, 0], 0.5), T[:600])
+    need = demand(VEHICLE, ref)
+    assert need.rotor_share_max.max() > need.thrust_share.max() + 0.3

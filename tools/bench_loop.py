@@ -38,7 +38,8 @@ from mavquad.control.config import ControllerConfig
 from mavquad.core.vehicle import load_vehicle
 from mavquad.heap import freeze_heap
 from mavquad.loopback import cpu_s, free_udp_port
-from mavquad.planning.trajectories import mission, pattern_segments
+from mavquad.planning.missions import pattern_segments
+from mavquad.planning.trajectories import mission
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -16,7 +16,8 @@ from mavquad.offboard.flight import Flight
 from mavquad.offboard.loop import warn
 from mavquad.offboard.outputs import OUTPUTS
 from mavquad.offboard.summary import summarize
-from mavquad.planning.trajectories import PATTERNS, pattern_segments
+from mavquad.planning.missions import PATTERNS, pattern_segments
+from mavquad.planning.trajectories import TAKEOFF_ALTITUDE_M
 
 
 def add_arguments(parser) -> None:
@@ -42,7 +43,7 @@ def add_arguments(parser) -> None:
     parser.add_argument(
         "--lockstep", action="store_true", help="one tick per telemetry sample, echoing its time"
     )
-    parser.add_argument("--takeoff-altitude-m", type=float, default=1.0)
+    parser.add_argument("--takeoff-altitude-m", type=float, default=TAKEOFF_ALTITUDE_M)
     parser.add_argument("--heartbeat-timeout-s", type=float, default=10.0)
     parser.add_argument(
         "--target-system", type=int, default=1, help="the vehicle's system id (also ours)"
@@ -94,7 +95,9 @@ def run_from_args(args) -> int:
     signing_key = load_key(args.signing_key) if args.signing_key else None
     vehicle = load_vehicle(args.vehicle)
     config = ControllerConfig(controller=args.controller, rate_hz=args.rate_hz)
-    pattern = pattern_segments(args.trajectory, vehicle, config, args.duration)
+    pattern = pattern_segments(
+        args.trajectory, vehicle, config, args.duration, args.takeoff_altitude_m
+    )
     log_dir = Path(args.log or time.strftime("logs/fly-%Y%m%d-%H%M%S"))
     log_dir.mkdir(parents=True, exist_ok=True)
     flight_dir = log_dir
@@ -122,5 +125,3 @@ def run_from_args(args) -> int:
 
 def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
-
-

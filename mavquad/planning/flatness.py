@@ -17,9 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mavquad.core.frames import wrap_angle
-from mavquad.core.mixer import Mixer
 from mavquad.core.vehicle import GRAVITY_MPS2, Vehicle
-from mavquad.planning.trajectories import SmoothMove, smoothstep7
 
 
 @dataclass
@@ -135,49 +133,3 @@ def flat_reference(
     wrench = np.column_stack([thrust, torque])
     wrench_rate = np.gradient(wrench, dt, axis=0) if len(t_s) > 1 else np.zeros_like(wrench)
     return Reference(t_s, state, wrench, wrench_rate, thrust_vec, dt)
-
-
-def reference_margins(vehicle: Vehicle, reference: Reference) -> tuple[float, float, float]:
-    """(max tilt in rad, max and min rotor thrust as shares of the rotor limit) a reference needs.
-
-    Yaw torque is left out: the mixer gives it up first when the rotors cannot make it all.
-    """
-    tilt = np.arccos(np.clip(np.cos(reference.state[:, 3]) * np.cos(reference.state[:, 4]), -1, 1))
-    wrench = reference.wrench.copy()
-    wrench[:, 3] = 0.0
-    rotor = Mixer.for_vehicle(vehicle).rotor_thrusts(wrench.T) / vehicle.motor_thrust_max_n
-    return float(tilt.max()), float(rotor.max()), float(rotor.min())
-
-
-def fastest_feasible_duration(
-    vehicle: Vehicle,
-    start_ned,
-    end_ned,
-    tilt_max_rad: float,
-    profile=smoothstep7,
-    rotor_share_max: float = 0.92,
-    dt_s: float = 0.002,
-) -> float:
-    """Shortest `SmoothMove` duration whose flat reference stays within the tilt limit and the
-    rotor limits (with a margin for feedback), by bisection: a step shaped to the vehicle.
-    """
-    idle_share = vehicle.motor_thrust_min_n / vehicle.motor_thrust_max_n
-    rotor_share_min = idle_share + (1.0 - rotor_share_max)
-
-    def feasible(duration: float) -> bool:
-        move = SmoothMove(start_ned, end_ned, duration, profile=profile)
-        ref = flat_reference(vehicle, move, np.arange(-0.1, duration + 0.1, dt_s))
-        tilt, rotor_max, rotor_min = reference_margins(vehicle, ref)
-        return (
-            tilt <= tilt_max_rad and rotor_max <= rotor_share_max and rotor_min >= rotor_share_min
-        )
-
-    lo, hi = 0.05, 0.5
-    while not feasible(hi):
-        lo, hi = hi, hi * 2
-        if hi > 100:
-            raise ValueError("no feasible duration below 100 s for this move")
-    for _ in range(30):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (lo, mid) if feasible(mid) else (mid, hi)
-    return hi

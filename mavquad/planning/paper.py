@@ -3,13 +3,11 @@ its Table II."""
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from mavquad.core.frames import paper_to_ned
 from mavquad.core.vehicle import Vehicle
-from mavquad.planning.flatness import fastest_feasible_duration
+from mavquad.planning.feasibility import Limits, fastest_feasible_duration
 from mavquad.planning.trajectories import SCurveProfile, SmoothMove
 
 PAPER_TABLE_II = {  # axis: (rise s, settle s, overshoot %), the paper's MPC step to (1, 1, 1) m
@@ -18,14 +16,15 @@ PAPER_TABLE_II = {  # axis: (rise s, settle s, overshoot %), the paper's MPC ste
     "z": (0.77, 1.745, 2.1275),
 }
 STEP_TARGET_PAPER = (1.0, 1.0, 1.0)
-STEP_TILT_MARGIN_DEG = 3.0  # the shaped step leaves this much tilt to the feedback
 STEP_PROFILE = SCurveProfile(0.2)
 
 
 def step_trajectory(vehicle: Vehicle, config) -> SmoothMove:
-    """The paper's step from rest to (1, 1, 1) m, shaped to the vehicle's limits and the
-    tilt limit of `config` (a ControllerConfig)."""
+    """The paper's step from rest to (1, 1, 1) m, as fast as the vehicle and the limits of
+    `config` (a ControllerConfig) allow."""
     start, end = np.zeros(3), paper_to_ned(STEP_TARGET_PAPER)
-    tilt = math.radians(config.tilt_max_deg - STEP_TILT_MARGIN_DEG)
-    duration = fastest_feasible_duration(vehicle, start, end, tilt, STEP_PROFILE)
+    limits = Limits.for_controller(config)
+    duration = fastest_feasible_duration(
+        vehicle, start, end, limits, STEP_PROFILE, config.yaw_return_s
+    )
     return SmoothMove(start, end, duration, profile=STEP_PROFILE)

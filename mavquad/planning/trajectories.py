@@ -2,27 +2,25 @@
 
 Every trajectory answers `sample(t)` for an array of times with a `TrajectorySample`; the
 flatness module turns that into attitude, rate, thrust and torque references.  Built-ins:
-hover, step (shaped to what the vehicle can fly), line, helix, figure-eight, waypoints from a
-file, and a `Sequence` of such segments flown one after another.  `mission` builds a whole
-flight by name (take-off, the named pattern, landing) relative to where the vehicle arms.
-Positions given "in the paper's frame" go through `frames.paper_to_ned`.
+hover, smooth moves (the step, the line), helix, figure-eight, waypoints, and a `Sequence` of
+such segments flown one after another.  `mission` wraps a pattern in a take-off and a landing
+relative to where the vehicle arms (`missions` builds the patterns by name).  Positions given
+"in the paper's frame" go through `frames.paper_to_ned`.
 """
 
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
-from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from mavquad.control.config import ControllerConfig
-    from mavquad.core.vehicle import Vehicle
-
 SMOOTHSTEP7_PEAK_RATIO = 35 / 16  # peak speed of a smoothstep7 move over its mean speed
+
+
+class PlanError(ValueError):
+    """A plan refused before take-off (unreadable, below the ground, beyond the vehicle); its
+    message is one line naming the plan, what is wrong and, where there is one, the fix."""
 
 
 @dataclass
@@ -241,7 +239,8 @@ class FigureEight:
 
 
 class Waypoints:
-    """Rest-to-rest smooth moves through a list of NED points at a cruise speed."""
+    """Rest-to-rest smooth moves through a list of NED points at a peak speed, resting dwell_s
+    at each (read from a file by `mavquad.planning.waypoints`)."""
 
     def __init__(self, points_ned, speed_mps: float = 1.0, dwell_s: float = 1.0):
         points = np.asarray(points_ned, dtype=float)
@@ -250,6 +249,7 @@ class Waypoints:
         if speed_mps <= 0 or dwell_s < 0:
             raise ValueError("waypoint speed must be > 0 and dwell >= 0")
         self.points = points
+        self.speed_mps = speed_mps
         self.segments = []
         t = dwell_s
         for a, b in zip(points[:-1], points[1:], strict=True):
@@ -261,17 +261,6 @@ class Waypoints:
     @property
     def start_ned(self) -> np.ndarray:
         return self.points[0]
-
-    @classmethod
-    def from_file(cls, path: str | Path) -> Waypoints:
-        """TOML: `points_ned = [[x, y, z], ...]`, optional `speed_mps`, `dwell_s`."""
-        try:
-            data = tomllib.loads(Path(path).read_text())
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise ValueError(f"waypoint file {path}: {exc}") from None
-        if "points_ned" not in data:
-            raise ValueError(f"waypoint file {path}: missing points_ned")
-        return cls(data["points_ned"], data.get("speed_mps", 1.0), data.get("dwell_s", 1.0))
 
     def sample(self, t) -> TrajectorySample:
         t = np.asarray(t, dtype=float)
@@ -382,6 +371,7 @@ class Sequence:
         return out
 
 
+TAKEOFF_ALTITUDE_M = 1.0  # default height of the take-off above home, where a pattern starts
 TAKEOFF_SPEED_MPS = 1.0  # peak climb speed of the take-off
 LANDING_SPEED_MPS = 0.75  # peak descent speed of the landing
 LANDING_BELOW_M = 0.15  # the landing ends this far below the take-off point, to touch down
@@ -389,59 +379,6 @@ HELIX_RADIUS_M = 1.0
 HELIX_PERIOD_S = 8.0
 HELIX_CLIMB_MPS = 0.1
 FIGURE8_PERIOD_S = 10.0
-PATTERNS = ("hover", "step", "line", "helix", "figure8", "waypoints:FILE", "demo")
-
-
-def _step(vehicle: Vehicle, config: ControllerConfig) -> SmoothMove:
-    """The paper's step to (1, 1, 1) m, shaped to the vehicle (as in the step experiment)."""
-    from mavquad.planning.paper import step_trajectory  # it imports this module: import it late
-
-    return step_trajectory(vehicle, config)
-
-
-def pattern_segments(
-    name: str, vehicle: Vehicle, config: ControllerConfig, duration_s: float | None = None
-) -> list[Segment]:
-    """The named flight pattern as segments relative to its own start (see PATTERNS).
-
-    duration_s overrides the time spent in a single pattern (not `demo`); each pattern ends at
-    rest.  `waypoints:FILE` reads a TOML file (`Waypoints.from_file`), its first point placed
-    where the take-off ends.
-    """
-    from mavquad.core.frames import paper_to_ned
-
-    origin = np.zeros(3)
-    helix = Helix(origin, HELIX_RADIUS_M, HELIX_PERIOD_S, HELIX_CLIMB_MPS)
-    helix_segment = Segment(helix, 2 * HELIX_PERIOD_S, HELIX_PERIOD_S / 4, name="helix")
-    if name == "demo":
-        return [Segment(_step(vehicle, config), 5.0, name="step"), helix_segment]
-    moving_s = 0.0  # how long a pattern that is not eased moves: its shortest duration
-    if name.startswith("waypoints:"):
-        waypoints = Waypoints.from_file(name.removeprefix("waypoints:"))
-        segment = Segment(waypoints, waypoints.duration_s)
-        moving_s = waypoints.duration_s
-    elif name == "hover":
-        segment = Segment(Hover(origin), 10.0)
-    elif name == "step":
-        step = _step(vehicle, config)
-        segment, moving_s = Segment(step, 5.0), step.duration_s
-    elif name == "line":  # the paper's line experiment from its start: (0, 1, 3) -> (2, 2, 5) m
-        line = SmoothMove(origin, paper_to_ned((2, 1, 2)), 4.0, 1.0)
-        segment, moving_s = Segment(line, 8.0), line.t_start_s + line.duration_s
-    elif name == "helix":
-        segment = helix_segment
-    elif name == "figure8":
-        eight = FigureEight(origin, period_s=FIGURE8_PERIOD_S)
-        segment = Segment(eight, 2 * FIGURE8_PERIOD_S, FIGURE8_PERIOD_S / 4)
-    else:
-        raise ValueError(f"unknown trajectory {name!r}: choose from {', '.join(PATTERNS)}")
-    if duration_s is None:
-        return [Segment(segment.trajectory, segment.duration_s, segment.ease_s, name)]
-    if duration_s < moving_s:
-        raise ValueError(
-            f"duration {duration_s:g} s is too short for {name}: it moves for {moving_s:.3g} s"
-        )
-    return [Segment(segment.trajectory, duration_s, min(segment.ease_s, duration_s / 2), name)]
 
 
 def landing_segment(from_ned, ground_z_ned: float) -> Segment:
