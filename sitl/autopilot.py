@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from mavquad.core.frames import (
+    attitude_and_thrust,
     euler_from_quaternion,
-    euler_from_rotation,
     quaternion_from_euler,
     quaternion_multiply,
     rotation_body_to_ned,
@@ -94,18 +94,6 @@ def attitude_error(q: Quat, q_sp: Quat) -> Vec3:
         return (0.0, 0.0, 0.0)
     angle = 2.0 * math.atan2(norm, w)
     return (angle * x / norm, angle * y / norm, angle * z / norm)
-
-
-def attitude_from_thrust_vector(thrust_ned: Vec3, yaw: float) -> tuple[float, float, float]:
-    """ZYX Euler angles whose body -z points along thrust_ned and whose heading is yaw."""
-    norm = math.sqrt(sum(c * c for c in thrust_ned))
-    zx, zy, zz = (-c / norm for c in thrust_ned)
-    hx, hy = -math.sin(yaw), math.cos(yaw)  # the heading's y axis, horizontal
-    xx, xy, xz = hy * zz, -hx * zz, hx * zy - hy * zx  # heading_y x body_z
-    norm = math.sqrt(xx * xx + xy * xy + xz * xz)
-    xx, xy, xz = xx / norm, xy / norm, xz / norm
-    yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx  # body_z x body_x
-    return euler_from_rotation(np.array([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]]))
 
 
 def _clip(value: float, limit: float) -> float:
@@ -220,28 +208,8 @@ class InnerLoops:
         rates = (state[9], state[10], state[11])
         torque = self.rate.torque(rate_sp, rates, dt_s, self.saturated)
         wrench = np.array([thrust_n, *torque])
-        yaw_limited = self._fit_yaw(wrench)
-        thrusts, saturated = self.mixer.saturate(wrench)
-        self.saturated = saturated or yaw_limited
+        thrusts, self.saturated = self.mixer.saturate(wrench)
         return thrusts
-
-    def _fit_yaw(self, wrench: np.ndarray) -> bool:
-        """Shrink the yaw torque of wrench (in place) to what the rotors have left; True if cut.
-
-        Mixer.saturate drops yaw entirely when a demand does not fit; scaling it down first
-        keeps the heading controllable while thrust and roll/pitch take priority.
-        """
-        mixer = self.mixer
-        base = mixer.rotor_thrusts(np.array([wrench[0], wrench[1], wrench[2], 0.0]))
-        per_yaw = mixer.inverse[:, 3] * wrench[3]
-        scale = 1.0
-        for f, d in zip(base, per_yaw, strict=True):
-            if d > 0.0:
-                scale = min(scale, max(0.0, (mixer.thrust_max_n - f) / d))
-            elif d < 0.0:
-                scale = min(scale, max(0.0, (mixer.thrust_min_n - f) / d))
-        wrench[3] *= scale
-        return scale < 1.0
 
     def from_attitude(self, q_sp: Quat, thrust_n: float, state, dt_s: float) -> np.ndarray:
         """Rotor thrusts that track attitude q_sp with collective thrust_n."""
@@ -295,15 +263,16 @@ class PositionController:
             error = v_sp[i] - state[6 + i]
             self.integral[i] = _clip(self.integral[i] + gains_i[i] * error * dt_s, limits[i])
             accel.append(gains_p[i] * error + self.integral[i])
-        # thrust vector in NED: m (a - g e_z); keep it within the tilt and thrust limits
-        up = max(self.thrust_min_n, self.mass_kg * (GRAVITY_MPS2 - accel[2]))
+        # T b3 = m (g e_z - a), b3 the body z axis; keep it within the tilt and thrust limits
+        down = max(self.thrust_min_n, self.mass_kg * (GRAVITY_MPS2 - accel[2]))
         horizontal = math.hypot(accel[0], accel[1]) * self.mass_kg
-        horizontal_max = up * math.tan(g.tilt_max_rad)
+        horizontal_max = down * math.tan(g.tilt_max_rad)
         scale = 1.0 if horizontal <= horizontal_max else horizontal_max / horizontal
-        thrust_ned = (accel[0] * self.mass_kg * scale, accel[1] * self.mass_kg * scale, -up)
-        magnitude = math.sqrt(sum(c * c for c in thrust_ned))
+        along_b3 = np.array(
+            [-accel[0] * self.mass_kg * scale, -accel[1] * self.mass_kg * scale, down]
+        )
+        magnitude = float(np.linalg.norm(along_b3))
         if magnitude > self.thrust_max_n:
-            thrust_ned = tuple(c * self.thrust_max_n / magnitude for c in thrust_ned)
-            magnitude = self.thrust_max_n
-        roll, pitch, yaw = attitude_from_thrust_vector(thrust_ned, yaw_sp)
-        return quaternion_from_euler(roll, pitch, yaw), magnitude
+            along_b3 *= self.thrust_max_n / magnitude
+        euler, thrust_n = attitude_and_thrust(along_b3, yaw_sp)
+        return quaternion_from_euler(*map(float, euler)), float(thrust_n)

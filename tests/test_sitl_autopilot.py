@@ -15,7 +15,6 @@ from sitl.autopilot import (
     InnerLoops,
     PositionController,
     attitude_error,
-    attitude_from_thrust_vector,
     gains_for_vehicle,
 )
 from sitl.commander import ACCEPTED, TEMPORARILY_REJECTED, Commander
@@ -55,14 +54,6 @@ def test_attitude_error_is_the_body_rotation_vector():
     assert attitude_error(q, q) == pytest.approx((0.0, 0.0, 0.0))
     # the shorter way round: -q is the same attitude
     assert attitude_error(q, tuple(-c for c in q)) == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
-
-
-def test_attitude_from_thrust_vector_points_body_z_against_thrust():
-    thrust = np.array([2.0, -1.0, -9.0])
-    roll, pitch, yaw = attitude_from_thrust_vector(tuple(thrust), 0.7)
-    body_z = rotation_body_to_ned(roll, pitch, yaw)[:, 2]
-    assert body_z == pytest.approx(-thrust / np.linalg.norm(thrust))
-    assert attitude_from_thrust_vector((0.0, 0.0, -9.0), 0.7) == pytest.approx((0, 0, 0.7))
 
 
 def test_rate_loop_tracks_a_rate_step(vehicle):

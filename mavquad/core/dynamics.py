@@ -56,6 +56,22 @@ def derivative(state, wrench, force_ned, mass_kg, inertia_kg_m2) -> list[float]:
     ]
 
 
+def rk4_step(rates, x, h: float) -> list[float]:
+    """x one classical Runge-Kutta step of h seconds on, for dx/dt = rates(x).
+
+    x and rates(x) are flat sequences of floats (lists, or 1-D arrays); the result is a list.
+    Plain floats, because the plant takes 1000 of these steps per simulated second.
+    """
+    k1 = rates(x)
+    k2 = rates([a + 0.5 * h * b for a, b in zip(x, k1, strict=True)])
+    k3 = rates([a + 0.5 * h * b for a, b in zip(x, k2, strict=True)])
+    k4 = rates([a + h * b for a, b in zip(x, k3, strict=True)])
+    s = h / 6.0
+    return [
+        a + s * (b + 2.0 * c + 2.0 * d + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4, strict=True)
+    ]
+
+
 def hover_wrench(vehicle: Vehicle) -> np.ndarray:
     """The wrench that holds the vehicle still: thrust equal to weight, no torque."""
     return np.array([vehicle.weight_n, 0.0, 0.0, 0.0])

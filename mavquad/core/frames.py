@@ -92,9 +92,45 @@ def tilt_rad(roll: float, pitch: float) -> float:
     return math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch))))
 
 
-def wrap_angle(angle: float) -> float:
-    """Wrap to (-π, π]."""
-    return math.pi - (math.pi - angle) % (2 * math.pi)
+def wrap_angle(angle):
+    """An angle (rad) wrapped to (-π, π]: a float, or elementwise for an array.
+
+    Angles already in range come back unchanged; a float is wrapped exactly (IEEE remainder).
+    """
+    if isinstance(angle, (float, int)):
+        if -math.pi < angle <= math.pi:
+            return float(angle)
+        wrapped = math.remainder(angle, 2.0 * math.pi)  # exact, in [-π, π]
+        return math.pi if wrapped <= -math.pi else wrapped
+    angle = np.asarray(angle, dtype=float)
+    wrapped = np.pi - np.mod(np.pi - angle, 2.0 * np.pi)  # rounding may leave it at -π
+    wrapped = np.where(wrapped <= -np.pi, np.pi, wrapped)
+    return np.where((angle > -np.pi) & (angle <= np.pi), angle, wrapped)
+
+
+def attitude_and_thrust(thrust_along_body_z_n, yaw):
+    """ZYX Euler angles (..., 3) and thrust T (...) of the attitude whose body z axis b3 points
+    along the given vector T b3 (N, NED; the rotors push along -b3) and whose ZYX yaw is yaw.
+
+    T b3 = m (g e_z - a) + F_ext for an acceleration a under an external force F_ext. Body x is
+    b1 = y_c × b3 / |y_c × b3| with the heading's horizontal y_c = (-sin ψ, cos ψ, 0). Takes one
+    vector (3,) or many (L, 3) with as many yaws; written by components, as it runs every tick.
+    """
+    vector = np.asarray(thrust_along_body_z_n, dtype=float)
+    tx, ty, tz = vector[..., 0], vector[..., 1], vector[..., 2]
+    thrust = np.sqrt(tx * tx + ty * ty + tz * tz)
+    b3x, b3y, b3z = tx / thrust, ty / thrust, tz / thrust
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    b1x, b1y, b1z = cy * b3z, sy * b3z, -sy * b3y - cy * b3x  # y_c × b3
+    norm = np.sqrt(b1x * b1x + b1y * b1y + b1z * b1z)
+    b1x, b1y, b1z = b1x / norm, b1y / norm, b1z / norm
+    b2z = b3x * b1y - b3y * b1x  # (b3 × b1)_z
+    # R = [b1 b2 b3]; the extraction of euler_from_rotation, vectorized
+    euler = np.stack(
+        [np.arctan2(b2z, b3z), -np.arcsin(np.clip(b1z, -1.0, 1.0)), np.arctan2(b1y, b1x)],
+        axis=-1,
+    )
+    return euler, thrust
 
 
 def paper_to_ned(xyz_up) -> np.ndarray:

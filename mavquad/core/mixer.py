@@ -72,16 +72,24 @@ class Mixer:
         return self.inverse @ wrench
 
     def saturate(self, wrench: np.ndarray) -> tuple[np.ndarray, bool]:
-        """Rotor thrusts within limits for a wrench, and whether any limit was hit.
+        """Rotor thrusts within limits for a wrench, and whether the demand did not fit.
 
-        Keeps collective thrust and roll/pitch first: when the demand does not fit, yaw torque is
-        dropped before the result is clipped, as PX4's and ArduPilot's mixers prioritize.
+        Collective thrust and roll/pitch come first: when the demand does not fit, the yaw
+        torque is scaled down to what the rotors have left beside them (none if they are out of
+        room already), as PX4's and ArduPilot's mixers give up yaw first; what still does not
+        fit is clipped.
         """
         thrusts = self.inverse @ wrench
-        saturated = not self._fits(thrusts)
-        if saturated:
-            thrusts = self.inverse @ np.array([wrench[0], wrench[1], wrench[2], 0.0])
-        return np.clip(thrusts, self.thrust_min_n, self.thrust_max_n), saturated
+        if self._fits(thrusts):
+            return np.clip(thrusts, self.thrust_min_n, self.thrust_max_n), False
+        without_yaw = self.inverse[:, :3] @ wrench[:3]
+        per_yaw = self.inverse[:, 3] * wrench[3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            room = np.where(per_yaw > 0.0, self.thrust_max_n, self.thrust_min_n) - without_yaw
+            share = room / per_yaw
+        scale = float(np.clip(np.min(share, where=per_yaw != 0.0, initial=1.0), 0.0, 1.0))
+        thrusts = without_yaw + scale * per_yaw
+        return np.clip(thrusts, self.thrust_min_n, self.thrust_max_n), True
 
     def _fits(self, thrusts: np.ndarray) -> bool:
         """Within limits up to 0.1 % of full thrust: a QP solved to tolerance counts as inside."""

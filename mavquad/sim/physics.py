@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from mavquad.core.dynamics import NX, derivative
+from mavquad.core.dynamics import NX, derivative, rk4_step
 from mavquad.core.mixer import mixer_matrix
 from mavquad.core.vehicle import Vehicle
 
@@ -83,8 +83,9 @@ class Plant:
         for _ in range(steps):
             self._step(self.physics_dt_s)
 
-    def _rates(self, x, w, wind):
-        """Derivative of (rigid body, rotor speeds) for RK4."""
+    def _rates(self, xw, wind) -> list[float]:
+        """Derivative of (rigid body, rotor speeds), one flat list, for the RK4 step."""
+        x, w = xw[:NX], xw[NX:]
         air = (x[6] - wind[0], x[7] - wind[1], x[8] - wind[2])
         speed = math.sqrt(air[0] * air[0] + air[1] * air[1] + air[2] * air[2])
         c = -self._drag * speed
@@ -93,30 +94,12 @@ class Plant:
         )
         tau = self._tau_m
         dw = [(wc - wi) / tau for wc, wi in zip(self.rotor_speed_command_radps, w, strict=True)]
-        return dx, dw
+        return dx + dw
 
     def _step(self, h: float) -> None:
-        x, w = self.x, self.rotor_speed_radps
         wind = self.wind_ned()
-        k1x, k1w = self._rates(x, w, wind)
-        x2 = [a + 0.5 * h * b for a, b in zip(x, k1x, strict=True)]
-        w2 = [a + 0.5 * h * b for a, b in zip(w, k1w, strict=True)]
-        k2x, k2w = self._rates(x2, w2, wind)
-        x3 = [a + 0.5 * h * b for a, b in zip(x, k2x, strict=True)]
-        w3 = [a + 0.5 * h * b for a, b in zip(w, k2w, strict=True)]
-        k3x, k3w = self._rates(x3, w3, wind)
-        x4 = [a + h * b for a, b in zip(x, k3x, strict=True)]
-        w4 = [a + h * b for a, b in zip(w, k3w, strict=True)]
-        k4x, k4w = self._rates(x4, w4, wind)
-        s = h / 6.0
-        self.x = [
-            a + s * (b + 2 * c + 2 * d + e)
-            for a, b, c, d, e in zip(x, k1x, k2x, k3x, k4x, strict=True)
-        ]
-        self.rotor_speed_radps = [
-            a + s * (b + 2 * c + 2 * d + e)
-            for a, b, c, d, e in zip(w, k1w, k2w, k3w, k4w, strict=True)
-        ]
+        xw = rk4_step(lambda s: self._rates(s, wind), self.x + self.rotor_speed_radps, h)
+        self.x, self.rotor_speed_radps = xw[:NX], xw[NX:]
         self.t_s += h
         self._ground_contact()
 
