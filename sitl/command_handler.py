@@ -17,6 +17,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from pymavlink.dialects.v20.common import MAVLink_message
 
 from sitl.profiles import Mode
+from sitl.setpoints import all_finite
 from sitl.simulated_vehicle import Simulator
 from sitl.streams import TICK_MESSAGES, Schedule, Telemetry
 
@@ -55,10 +56,6 @@ class Reply:
     then_send: list[MAVLink_message] = field(default_factory=list)
     notify: bool = True  # text goes out as STATUSTEXT (else only to the debug log)
     kind: str | None = None  # "nan" or "range" when a parameter value was the reason
-
-
-def _finite(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)
 
 
 def _bad(value: float) -> str:
@@ -101,7 +98,7 @@ class CommandHandler:
     # --- streams -----------------------------------------------------------------------------
 
     def _message_id(self, value: float) -> int | None:
-        return int(value) if _finite(value) and 0 <= value < 2**24 else None
+        return int(value) if all_finite(value) and 0 <= value < 2**24 else None
 
     def _set_message_interval(self, cmd: Command, link: str) -> Reply:
         msg_id, interval_us = self._message_id(cmd.params[0]), cmd.params[1]
@@ -112,7 +109,7 @@ class CommandHandler:
         if not schedule.knows(msg_id):
             text = f"SET_MESSAGE_INTERVAL: message {msg_id} not streamed"
             return Reply(DENIED, text, notify=False)
-        if not _finite(interval_us) or interval_us < -1:
+        if not all_finite(interval_us) or interval_us < -1:
             text = f"SET_MESSAGE_INTERVAL: bad interval {interval_us:g} us"
             return Reply(DENIED, text, notify=False, kind=_bad(interval_us))
         if self.lockstep and msg_id in TICK_MESSAGES:
@@ -167,7 +164,7 @@ class CommandHandler:
     def _set_mode(self, cmd: Command, link: str) -> Reply:
         base_mode, main_mode, sub_mode = cmd.params[0], cmd.params[1], cmd.params[2]
         custom = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if not _finite(base_mode, main_mode, sub_mode):
+        if not all_finite(base_mode, main_mode, sub_mode):
             text = f"DO_SET_MODE: params not finite ({base_mode:g}, {main_mode:g}, {sub_mode:g})"
             return Reply(DENIED, text, kind="nan")
         if not int(base_mode) & custom:
@@ -194,7 +191,7 @@ class CommandHandler:
         else:
             amsl = cmd.frame not in _RELATIVE_FRAMES
         height_m = altitude - self.sim.config.home_alt_m if amsl else altitude
-        if not _finite(height_m) or height_m > MAX_TAKEOFF_HEIGHT_M:
+        if not all_finite(height_m) or height_m > MAX_TAKEOFF_HEIGHT_M:
             text = f"Takeoff denied: {height_m:g} m above home (at most {MAX_TAKEOFF_HEIGHT_M:g})"
             return Reply(DENIED, text, kind=_bad(height_m))
         return self._climb_to(-height_m)

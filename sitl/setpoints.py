@@ -47,8 +47,13 @@ class AttitudeSetpoint:
     time_boot_ms: int
 
 
+def all_finite(*values: float) -> bool:
+    """No NaN or infinity among values: MAVLink float fields carry them as any other float."""
+    return all(math.isfinite(v) for v in values)
+
+
 def _finite(values, what: str) -> None:
-    if not all(math.isfinite(v) for v in values):
+    if not all_finite(*values):
         raise SetpointError("nan", f"{what} not finite: {list(values)}")
 
 
