@@ -11,17 +11,19 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl.command_handler import Command, Reply
+from mavquad.mavlink.link import MavLink
+from sitl.command_handler import Command, CommandHandler, Reply
+from sitl.config import SitlConfig
+from sitl.counters import Counters
 from sitl.params import Parameters, parameter_table
+from sitl.profiles import Profile
 from sitl.setpoints import SetpointError, actuator_setpoint, attitude_setpoint
+from sitl.simulated_vehicle import Simulator
 from sitl.throttle import Throttle
-
-if TYPE_CHECKING:
-    from sitl.server import SitlServer
 
 logger = logging.getLogger("sitl")
 
@@ -42,10 +44,29 @@ def _addressed_to_us(msg) -> bool:
     return msg.target_system in (0, SYSTEM_ID) and msg.target_component in (0, COMPONENT_ID)
 
 
+class Daemon(Protocol):
+    """What the inbox uses of the daemon that owns the links (sitl.server.SitlServer)."""
+
+    config: SitlConfig
+    profile: Profile
+    sim: Simulator
+    counters: Counters
+    commands: CommandHandler
+    links: dict[str, MavLink]
+    signing: bool
+
+    def statustext(self, severity: int, text: str) -> None: ...
+    def vehicle_time_ns(self) -> int: ...
+    def catch_up(self) -> None: ...
+    def flush_events(self) -> None: ...
+    def setpoint_applied(self, echo_ms: int) -> None: ...
+    def change_signing_key(self, key: bytes, initial_timestamp: int) -> None: ...
+
+
 class Inbox:
     """Routes the messages of every link; `dispatch(link_name, msg)` is their callback."""
 
-    def __init__(self, server: SitlServer) -> None:
+    def __init__(self, server: Daemon) -> None:
         self.server = server
         self.counters = server.counters
         self.texts = Throttle(REFUSAL_TEXTS_PER_S, 1.0)

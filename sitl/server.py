@@ -24,6 +24,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from mavquad.core.vehicle import Vehicle
 from mavquad.heap import freeze_heap
 from mavquad.mavlink.link import LinkError, MavLink
+from mavquad.mavlink.signing import SignatureStreams
 from mavquad.mavlink.transports import parse_url
 from sitl.command_handler import CommandHandler
 from sitl.config import SitlConfig
@@ -75,6 +76,7 @@ class SitlServer:
         self.inbox = Inbox(self)
         self.overruns = 0
         self._signing_key = signing_key
+        self._signature_streams: SignatureStreams = {}  # one replay state for every link
         self._steps_per_tick = max(1, round(config.physics_rate_hz / config.rate_hz))
         self._steps_per_wall_s = config.physics_rate_hz * config.speed_factor
         self._clock_base = (time.monotonic(), 0)  # (wall s, simulated steps) in real time
@@ -129,6 +131,7 @@ class SitlServer:
                         source_port=source_port if udpout else None,
                         answer_senders=True,
                         signing_link_id=link_id,
+                        signature_streams=self._signature_streams,
                     )
                 except LinkError as exc:
                     raise LinkError(f"{name} link: {exc}") from None

@@ -12,7 +12,7 @@ import math
 import os
 from pathlib import Path
 
-from mavquad.mavlink.link import LinkStats
+from mavquad.mavlink.stats import LinkStats
 from sitl.counters import pairs
 
 LINK_REJECTIONS = (  # LinkStats fields that count input the link refused

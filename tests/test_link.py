@@ -22,6 +22,7 @@ from mavquad.loopback import free_udp_port
 from mavquad.mavlink import link as link_module
 from mavquad.mavlink.commands import FIRST_RETRY_S, MAX_RETRY_S, command_long
 from mavquad.mavlink.link import LinkError, MavLink
+from mavquad.mavlink.signing import signing_now
 from mavquad.mavlink.telemetry import Telemetry
 from mavquad.offboard.flight import ARM_TIMEOUT_S
 
@@ -53,7 +54,7 @@ def packet(
     mav = mavlink2.MAVLink(None, sysid, 1)
     if key is not None:
         mav.signing.secret_key, mav.signing.sign_outgoing = key, True
-        mav.signing.timestamp = ts or link_module.signing_now()
+        mav.signing.timestamp = ts or signing_now()
     return heartbeat(mav, custom_mode).pack(mav)
 
 
@@ -301,7 +302,7 @@ def test_signing_accepts_same_key_rejects_the_rest():
             await until(lambda: s.rx_bad_signature == 2)
 
             # A forged packet with a far-future timestamp must not lock out the genuine stream.
-            future = link_module.signing_now() + 10**9
+            future = signing_now() + 10**9
             sock.sendto(
                 packet(sysid=7, custom_mode=6, key=bytes(32), ts=future), server.local_address
             )
@@ -311,6 +312,60 @@ def test_signing_accepts_same_key_rejects_the_rest():
         assert s.rx_packets == 3
         await client.close()
         await server.close()
+
+    run(main())
+
+
+def test_links_sharing_signature_streams_refuse_each_others_replays():
+    """A packet verified on one link of a process is a replay on the others that share its
+    replay state; a link with its own state takes it as a new stream (pymavlink's rule)."""
+
+    async def main():
+        shared: dict = {}
+        links = [
+            await MavLink.open("udpin:127.0.0.1:0", 1, 1, signing_key=KEY, signature_streams=s)
+            for s in (shared, shared, None)
+        ]
+        first, second, alone = links
+        captured = packet(sysid=7, custom_mode=9, key=KEY)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.sendto(captured, first.local_address)
+            assert await next_heartbeat(first, 9) is not None
+            assert shared == {(0, 7, 1): int.from_bytes(captured[-12:-6], "little")}
+            sock.sendto(captured, second.local_address)
+            await until(lambda: second.stats.rx_replayed == 1)
+            sock.sendto(captured, alone.local_address)
+            assert await next_heartbeat(alone, 9) is not None
+        assert second.stats.rx_packets == 0 and second.stats.rx_bad_signature == 1
+        for link in links:
+            await link.close()
+
+    run(main())
+
+
+def test_only_answers_to_our_own_timesync_requests_time_the_round_trip():
+    """TIMESYNC answers the vehicle gives another peer's request on the same link (its ts1 is a
+    plausible time of ours, as a second controller on this host would send) are not counted."""
+    now = [50.0]
+    telemetry = Telemetry(1, clock=lambda: now[0])
+    vehicle = mavlink2.MAVLink(None, 1, 1)
+
+    def answer(ts1_ns: int) -> bytes:
+        return mavlink2.MAVLink_timesync_message(777, ts1_ns).pack(vehicle)
+
+    async def main():
+        link = await MavLink.open("udpin:127.0.0.1:0", 255, 191)
+        link.on_message(telemetry.handle)
+        ours = telemetry.timesync_request(link.mav).ts1
+        now[0] += 0.040
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.sendto(answer(ours - 10_000_000), link.local_address)  # someone else's, earlier
+            await until(lambda: link.stats.rx_packets == 1)
+            assert telemetry.round_trip_s is None
+            sock.sendto(answer(ours), link.local_address)
+            await until(lambda: link.stats.rx_packets == 2)
+        assert telemetry.round_trip_s == pytest.approx(0.040)
+        await link.close()
 
     run(main())
 
@@ -334,7 +389,7 @@ def test_accept_unsigned_callback_and_signing_clock(monkeypatch):
             assert not (await next_heartbeat(link, 8)).get_signed()
 
         link.mav.signing.timestamp = 0  # pymavlink alone would only count packets from here
-        await until(lambda: link.mav.signing.timestamp >= link_module.signing_now() - 10**5)
+        await until(lambda: link.mav.signing.timestamp >= signing_now() - 10**5)
         await link.close()
 
     run(main())

@@ -10,9 +10,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink2
-from sitl_harness import HOVER_THRUST, Sender, start, wait_stats
+from sitl_harness import HOVER_THRUST, Client, Sender, start, wait_stats
 
-from mavquad.mavlink.link import signing_now
+from mavquad.loopback import free_udp_port
+from mavquad.mavlink.signing import signing_now
 
 KEY = bytes.fromhex("3a7f0c9e51d24b86a0e7f3c2195d8b64e2a90f1c7b3d5e8a46c1f09b2d7e3a58")
 WRONG = bytes.fromhex("c41e8a2f7b9d03e65a1c8f4b2e7d90a36f5b1c8e2d4a7f90b3c6e1d5a8f27b4c")
@@ -189,3 +190,40 @@ def test_setup_signing_changes_the_key_only_when_allowed(tmp_path):
         code = sitl.stop()
     assert code == 0, sitl.log()
     assert_keys_not_written([sitl.log_path, stats_path, *tlogs.iterdir()], KEY, NEW)
+
+
+def test_a_packet_captured_on_one_link_is_a_replay_on_the_other(tmp_path):
+    """The ground station's signed ARM, captured off the air and sent to the offboard link,
+    meets the same replay state there (one per sender's link id, system and component)."""
+    stats_path, gcs_port = tmp_path / "stats.json", free_udp_port()
+    gcs_client = Client(gcs_port)
+    sitl, client = start(
+        tmp_path,
+        *("--gcs", f"udpout:127.0.0.1:{gcs_port}", "--gcs-source-port", "0"),
+        *("--signing-key", str(key_file(tmp_path, KEY)), "--stats-file", str(stats_path)),
+    )
+    senders = []
+    try:
+        gcs_client.wait("HEARTBEAT", timeout=3)
+        ground_station = Sender(gcs_client.sitl_address, KEY)
+        replayer = Sender(client.sitl_address)
+        senders += (ground_station, replayer)
+        since = client.mark()
+        captured = ground_station.command(ARM, 1)
+        client.wait("HEARTBEAT", lambda m: m.base_mode & ARMED, since=since)
+        ground_station.command(ARM, 0)
+        client.wait("HEARTBEAT", lambda m: not m.base_mode & ARMED, since=since)
+        since = client.mark()
+        replayer.send_raw(captured)
+        stats = wait_stats(stats_path, lambda s: offboard(s)["rx_bad_signature"] >= 1, client)
+        assert offboard(stats)["rx_replayed"] == 1 and offboard(stats)["rx_packets"] == 0
+        assert stats["links"]["gcs"]["rx_packets"] == 2 and stats["accepted"]["command"] == 2
+        assert not stats["armed"]
+        assert "COMMAND_ACK" not in {m.get_type() for m in client.history[since:]}
+    finally:
+        for sender in senders:
+            sender.close()
+        gcs_client.close()
+        client.close()
+        code = sitl.stop()
+    assert code == 0, sitl.log()

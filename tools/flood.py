@@ -25,7 +25,7 @@ import time
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mavquad.mavlink.link import signing_now
+from mavquad.mavlink.signing import signing_now
 
 MIN_RATE, MAX_RATE = 1, 200_000  # datagrams per second
 MAX_SECONDS = 600.0

@@ -16,14 +16,14 @@ import struct
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
 from pathlib import Path
 from types import SimpleNamespace
 
 from pymavlink.dialects.v20 import common as mavlink2
 from pymavlink.dialects.v20.common import MAVLink_message
 
-from mavquad.mavlink.signing import KEY_BYTES
+from mavquad.mavlink.signing import KEY_BYTES, SignatureStreams, signing_now
+from mavquad.mavlink.stats import LinkStats
 from mavquad.mavlink.transports import LinkError, Transport, open_transport, os_error, parse_url
 
 __all__ = ["LinkError", "LinkStats", "MavLink"]
@@ -39,40 +39,11 @@ _MAGIC = re.compile(rb"[\xfd\xfe]")
 _MAX_FRAME = 280  # MAVLink 2: 10 header + 255 payload + 2 crc + 13 signature
 _SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
 _SETUP_SIGNING = mavlink2.MAVLINK_MSG_ID_SETUP_SIGNING  # carries the key: never logged
-_SIGNING_EPOCH_US = 1420070400 * 1_000_000  # 2015-01-01T00:00:00Z, origin of signing timestamps
 _MESSAGES = mavlink2.mavlink_map  # message id -> class (crc_extra)
 
 # pymavlink logs every signature check at INFO ("new stream", "old timestamp"): per-packet noise
 # that an attacker controls; LinkStats counts the same events.
 logging.getLogger("pymavlink").setLevel(logging.WARNING)
-
-
-@dataclass
-class LinkStats:
-    """Counters of one link, for logs and STATUSTEXT."""
-
-    rx_packets: int = 0  # good messages delivered
-    rx_bytes: int = 0
-    tx_packets: int = 0
-    tx_dropped_no_peer: int = 0  # nobody to send to (udpin before a sender, tcp disconnected)
-    rx_bad_crc: int = 0
-    rx_bad_signature: int = 0  # wrong key, or a replayed / stale timestamp
-    rx_replayed: int = 0  # of rx_bad_signature: signed with our key, but its timestamp was not new
-    rx_unsigned_rejected: int = 0
-    rx_junk_bytes: int = 0  # bytes outside any frame
-    rx_mavlink1: int = 0
-    rx_unknown_id: int = 0
-    rx_other_errors: int = 0
-    tx_errors: int = 0  # socket errors, and sends dropped because the transport's buffer was full
-    rx_queue_overflow: int = 0  # oldest queued messages dropped to keep RX_QUEUE_MAX
-
-    def as_dict(self) -> dict:
-        return asdict(self)
-
-
-def signing_now() -> int:
-    """Current time in MAVLink signing units (10 us since 2015-01-01)."""
-    return (time.time_ns() // 1000 - _SIGNING_EPOCH_US) // 10
 
 
 def _frame_size(buf: bytearray, pos: int) -> int:
@@ -137,6 +108,7 @@ class MavLink:
         source_port: int | None = None,
         answer_senders: bool = False,
         signing_link_id: int = 0,
+        signature_streams: SignatureStreams | None = None,
     ) -> MavLink:
         """Open the endpoint named by url; raise LinkError if it cannot be used.
 
@@ -144,6 +116,8 @@ class MavLink:
         (as PX4 SITL's links do), not only to its fixed target. With a signing key, only a
         verified signed message moves that reply address, and signing_link_id (0..255) tells
         this link's signature stream apart from others of the same system and component.
+        signature_streams is the replay state to share with this process's other links (a new
+        one of its own if None): a packet verified on any of them is then a replay on all.
         """
         endpoint = parse_url(url)
         if not 1 <= source_system <= 255 or not 0 <= source_component <= 255:
@@ -156,7 +130,9 @@ class MavLink:
             raise LinkError("source_port only applies to udpout:")
         link = cls(source_system, source_component)
         if signing_key is not None:
-            link._setup_signing(bytes(signing_key), accept_unsigned, signing_link_id)
+            link._setup_signing(
+                bytes(signing_key), accept_unsigned, signing_link_id, signature_streams
+            )
         link._transport = await open_transport(
             endpoint, link._feed, link.stats, source_port, answer_senders
         )
@@ -170,9 +146,15 @@ class MavLink:
         return link
 
     def _setup_signing(
-        self, key: bytes, accept_unsigned: Callable[[int], bool] | None, link_id: int
+        self,
+        key: bytes,
+        accept_unsigned: Callable[[int], bool] | None,
+        link_id: int,
+        streams: SignatureStreams | None,
     ) -> None:
         signing = self.mav.signing
+        if streams is not None:
+            signing.stream_timestamps = streams
         signing.secret_key, signing.link_id, signing.timestamp = key, link_id, signing_now()
         signing.sign_outgoing = True
         signing.allow_unsigned_callback = lambda _mav, msg_id: bool(

@@ -1,4 +1,5 @@
-"""MAVLink 2 signing keys: read from a file that only its owner can read, or made anew.
+"""MAVLink 2 signing: keys, read from a file only its owner can read or made anew; the clock;
+and the replay state a process keeps across all its links.
 
 A key file holds the 32-byte secret, raw or as 64 hex digits. It is refused when group or
 others may read it, as ssh refuses a private key, because whoever holds it can fly the vehicle.
@@ -10,9 +11,22 @@ from __future__ import annotations
 import os
 import secrets
 import stat
+import time
 from pathlib import Path
 
 KEY_BYTES = 32
+_EPOCH_US = 1420070400 * 1_000_000  # 2015-01-01T00:00:00Z, origin of signing timestamps
+
+
+def signing_now() -> int:
+    """Current time in MAVLink signing units (10 us since 2015-01-01)."""
+    return (time.time_ns() // 1000 - _EPOCH_US) // 10
+
+
+SignatureStreams = dict[tuple[int, int, int], int]
+"""Replay state: the last verified timestamp of each sender's (link id, system, component),
+the key pymavlink uses. One per process, shared by all its signing links, as the signing
+spec intends: else a packet captured on one link is a "new stream" on another for a minute."""
 
 
 class SigningKeyError(ValueError):

@@ -11,7 +11,8 @@ with a state a period later.
 It also keeps the autopilot's HEARTBEAT and landed state, passes its STATUSTEXTs on, hands
 COMMAND_ACKs to waiters, and times TIMESYNC round trips (answers to `timesync_request`, ts1
 echoed: the lowest of the last ROUND_TRIPS_KEPT is the link's round-trip delay, since a busy
-host only ever adds to one).
+host only ever adds to one). An answer counts only if its ts1 is one of our own latest
+requests, once: the autopilot answers every peer's request on a shared link alike.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ LANDED_HOLD_S = 0.5  # ... for this long counts as landed, when the vehicle does
 LANDED_STATE_FRESH_S = 1.0  # an EXTENDED_SYS_STATE older than this is not believed
 RESTART_BACKSTEP_MS = 1000  # time_boot_ms going back by more than this: the vehicle restarted
 ROUND_TRIPS_KEPT = 5  # TIMESYNC round trips the delay estimate is the lowest of
+TIMESYNC_REQUESTS_KEPT = 8  # our latest TIMESYNC requests (ts1, ns) an answer may match
 PAIR_TOLERANCE_MS = 5  # ATTITUDE and LOCAL_POSITION_NED this close describe one state, or
 # closer than half the faster stream's period if that is longer
 TRANSITS_KEPT = 100  # samples the vehicle-to-our-clock offset is the lowest of (1 s at 100 Hz)
@@ -71,6 +73,7 @@ class Telemetry:
         self._acks: dict[int, asyncio.Future] = {}
         self._still_since: float | None = None
         self._round_trips: deque[float] = deque(maxlen=ROUND_TRIPS_KEPT)
+        self._timesync_requests_ns: deque[int] = deque(maxlen=TIMESYNC_REQUESTS_KEPT)
         self._transits_s: deque[float] = deque(maxlen=TRANSITS_KEPT)  # arrival - time_boot
         self._intervals_ms = {
             kind: deque(maxlen=INTERVALS_KEPT) for kind in ("ATTITUDE", "LOCAL_POSITION_NED")
@@ -87,7 +90,9 @@ class Telemetry:
 
     def timesync_request(self, mav) -> object:
         """A TIMESYNC request stamped with our clock (ns), which the answer echoes in ts1."""
-        return mav.timesync_encode(0, round(self.clock() * 1e9))
+        stamp_ns = round(self.clock() * 1e9)
+        self._timesync_requests_ns.append(stamp_ns)
+        return mav.timesync_encode(0, stamp_ns)
 
     def fastest_arrival_s(self, sample: Sample) -> float:
         """When sample would have arrived (our clock) on the fastest way any sample came lately:
@@ -125,7 +130,8 @@ class Telemetry:
             if self.on_text is not None:
                 self.on_text(msg.text)
         elif kind == "TIMESYNC":
-            if msg.tc1 != 0 and 0 < msg.ts1 <= round(self.clock() * 1e9):
+            if msg.tc1 != 0 and msg.ts1 in self._timesync_requests_ns:  # an answer to us
+                self._timesync_requests_ns.remove(msg.ts1)
                 self._round_trips.append(self.clock() - msg.ts1 / 1e9)
         elif kind == "COMMAND_ACK":
             waiter = self._acks.get(msg.command)

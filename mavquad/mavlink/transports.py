@@ -15,10 +15,8 @@ import termios
 import tty
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:
-    from mavquad.mavlink.link import LinkStats
+from mavquad.mavlink.stats import LinkStats
 
 logger = logging.getLogger(__name__)
 
