@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mavquad.offboard.outputs import PX4_ATTITUDE_P
+from mavquad.mavlink.autopilots import PX4_ATTITUDE_P
 from sitl.autopilot import Gains
 
 

@@ -1,7 +1,8 @@
 """Autopilot profiles: how each one names its flight modes on the wire and what it accepts.
 
 The SITL has one set of flight modes (`Mode`); a profile maps them to HEARTBEAT custom_mode
-and back from MAV_CMD_DO_SET_MODE, as docs/PROTOCOL.md fixes them.
+and back from MAV_CMD_DO_SET_MODE, as docs/PROTOCOL.md fixes them, with the encodings of
+`mavquad.mavlink.autopilots`.
 """
 
 from __future__ import annotations
@@ -12,6 +13,19 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavquad.mavlink.autopilots import (
+    GENERIC_MODES,
+    PX4_AUTO,
+    PX4_AUTO_LAND,
+    PX4_AUTO_LOITER,
+    PX4_AUTO_TAKEOFF,
+    PX4_OFFBOARD,
+    PX4_POSCTL,
+    px4_custom_mode,
+    px4_mode_params,
+    px4_requested_mode,
+)
+
 
 class Mode(enum.Enum):
     """What flies the vehicle: nothing (idle), the external stream, or the autopilot itself."""
@@ -21,22 +35,6 @@ class Mode(enum.Enum):
     HOLD = "hold"  # generic HOLD, px4 AUTO.LOITER
     LAND = "land"  # generic LAND, px4 AUTO.LAND
     TAKEOFF = "takeoff"  # generic TAKEOFF, px4 AUTO.TAKEOFF
-
-
-def _px4(main_mode: int, sub_mode: int = 0) -> int:
-    """PX4's custom_mode: main_mode << 16 | sub_mode << 24."""
-    return main_mode << 16 | sub_mode << 24
-
-
-def _px4_params(custom_mode: int) -> tuple[float, float]:
-    """DO_SET_MODE param2, param3 (main mode, sub mode) for a PX4 custom_mode (from SET_MODE)."""
-    return float(custom_mode >> 16 & 0xFF), float(custom_mode >> 24 & 0xFF)
-
-
-def _px4_requested(param2: float, param3: float) -> int:
-    """custom_mode a PX4 DO_SET_MODE asks for (POSCTL and OFFBOARD ignore the sub-mode)."""
-    main_mode = int(param2)
-    return _px4(main_mode) if main_mode in (3, 6) else _px4(main_mode, int(param3))
 
 
 _CAPABILITIES = (
@@ -72,20 +70,22 @@ class Profile:
         return None
 
 
+_GENERIC_NAMES = {
+    Mode.IDLE: "STANDBY",
+    Mode.EXTERNAL: "EXTERNAL",
+    Mode.HOLD: "HOLD",
+    Mode.LAND: "LAND",
+    Mode.TAKEOFF: "TAKEOFF",
+}
+
 GENERIC = Profile(
     name="generic",
     autopilot=mavlink2.MAV_AUTOPILOT_GENERIC,
     setpoint_message="SET_ACTUATOR_CONTROL_TARGET",
     # bit 1024 was MAV_PROTOCOL_CAPABILITY_SET_ACTUATOR_TARGET before it was retired
     capabilities=_CAPABILITIES | mavlink2.MAV_PROTOCOL_CAPABILITY_RESERVED3,
-    custom_modes={Mode.IDLE: 0, Mode.EXTERNAL: 1, Mode.HOLD: 2, Mode.LAND: 3, Mode.TAKEOFF: 4},
-    mode_names={
-        Mode.IDLE: "STANDBY",
-        Mode.EXTERNAL: "EXTERNAL",
-        Mode.HOLD: "HOLD",
-        Mode.LAND: "LAND",
-        Mode.TAKEOFF: "TAKEOFF",
-    },
+    custom_modes={mode: GENERIC_MODES[name] for mode, name in _GENERIC_NAMES.items()},
+    mode_names=_GENERIC_NAMES,
     setpoints_take_over=True,
     idle_holds_in_air=False,
     requested_custom_mode=lambda param2, _param3: int(param2),
@@ -99,11 +99,11 @@ PX4 = Profile(
     setpoint_message="SET_ATTITUDE_TARGET",
     capabilities=_CAPABILITIES | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET,
     custom_modes={
-        Mode.IDLE: _px4(3),
-        Mode.EXTERNAL: _px4(6),
-        Mode.HOLD: _px4(4, 3),
-        Mode.LAND: _px4(4, 6),
-        Mode.TAKEOFF: _px4(4, 2),
+        Mode.IDLE: px4_custom_mode(PX4_POSCTL),
+        Mode.EXTERNAL: px4_custom_mode(PX4_OFFBOARD),
+        Mode.HOLD: px4_custom_mode(PX4_AUTO, PX4_AUTO_LOITER),
+        Mode.LAND: px4_custom_mode(PX4_AUTO, PX4_AUTO_LAND),
+        Mode.TAKEOFF: px4_custom_mode(PX4_AUTO, PX4_AUTO_TAKEOFF),
     },
     mode_names={
         Mode.IDLE: "Position",
@@ -114,8 +114,8 @@ PX4 = Profile(
     },
     setpoints_take_over=False,
     idle_holds_in_air=True,
-    requested_custom_mode=_px4_requested,
-    set_mode_params=_px4_params,
+    requested_custom_mode=px4_requested_mode,
+    set_mode_params=px4_mode_params,
     takeoff_param7_amsl=True,
 )
 

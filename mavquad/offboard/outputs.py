@@ -57,6 +57,14 @@ from mavquad.core.frames import (
 )
 from mavquad.core.mixer import Mixer
 from mavquad.core.vehicle import Vehicle
+from mavquad.mavlink.autopilots import (
+    ARDUCOPTER_MODES,
+    ARDUPILOT_ATTITUDE_P,
+    GENERIC_MODES,
+    PX4_ATTITUDE_P,
+    PX4_OFFBOARD,
+    px4_custom_mode,
+)
 from mavquad.mavlink.link import MavLink
 from mavquad.mavlink.telemetry import AUTOPILOT_COMPONENT
 
@@ -69,9 +77,6 @@ _IGNORE_RATES = (
 _IGNORE_ATTITUDE = mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 _IDENTITY = (1.0, 0.0, 0.0, 0.0)
 _CONTROLS_MIN = np.array([-1.0, -1.0, -1.0, 0.0])  # roll, pitch, yaw torque; thrust
-# the attitude loop's P gains (roll, pitch, yaw; 1/s): parameter names and defaults
-PX4_ATTITUDE_P = {"MC_ROLL_P": 6.5, "MC_PITCH_P": 6.5, "MC_YAW_P": 2.8}
-ARDUPILOT_ATTITUDE_P = {"ATC_ANG_RLL_P": 4.5, "ATC_ANG_PIT_P": 4.5, "ATC_ANG_YAW_P": 4.5}
 
 
 @dataclass(frozen=True)
@@ -87,21 +92,28 @@ class Autopilot:
     attitude_p: dict[str, float]  # attitude P gain parameters (roll, pitch, yaw) and defaults
 
 
+_EXTERNAL, _GUIDED_NOGPS = GENERIC_MODES["EXTERNAL"], ARDUCOPTER_MODES["GUIDED_NOGPS"]
 AUTOPILOTS = {
     mavlink2.MAV_AUTOPILOT_GENERIC: Autopilot(
-        "generic",
-        "actuator",
-        "EXTERNAL",
-        (1, 0),
-        1,
-        True,
-        PX4_ATTITUDE_P,  # mavquad-sitl's
-    ),
+        "generic", "actuator", "EXTERNAL", (_EXTERNAL, 0), _EXTERNAL, True, PX4_ATTITUDE_P
+    ),  # mavquad-sitl's gains are named as PX4's
     mavlink2.MAV_AUTOPILOT_PX4: Autopilot(
-        "px4", "rates", "OFFBOARD", (6, 0), 6 << 16, False, PX4_ATTITUDE_P
+        "px4",
+        "rates",
+        "OFFBOARD",
+        (PX4_OFFBOARD, 0),
+        px4_custom_mode(PX4_OFFBOARD),
+        False,
+        PX4_ATTITUDE_P,
     ),
     mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA: Autopilot(
-        "ardupilot", "rates", "GUIDED_NOGPS", (20, 0), 20, False, ARDUPILOT_ATTITUDE_P
+        "ardupilot",
+        "rates",
+        "GUIDED_NOGPS",
+        (_GUIDED_NOGPS, 0),
+        _GUIDED_NOGPS,
+        False,
+        ARDUPILOT_ATTITUDE_P,
     ),
 }
 
