@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import signal
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -17,19 +15,14 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavquad.core.vehicle import load_vehicle
-from mavquad.loopback import free_udp_port
-from mavquad.mavlink.link import signing_now
+from mavquad.loopback import free_udp_port, sitl_command, sitl_links, spawn, stop
+from mavquad.mavlink.signing import signing_now
 from mavquad.offboard.outputs import hover_controls
 
-ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_VEHICLE = load_vehicle()
 # the normalized collective thrust that holds the default vehicle (the one normalization)
 HOVER_THRUST = float(hover_controls(DEFAULT_VEHICLE)[3])
 START_TIMEOUT_S = 15.0  # first HEARTBEAT; imports alone take ~0.5 s on an idle machine
-
-
-def sitl_command(*args: str) -> list[str]:
-    return [sys.executable, "-m", "sitl.cli", *args]
 
 
 class Client:
@@ -193,25 +186,13 @@ class Sitl:
     def __init__(self, args: list[str], log_path: Path) -> None:
         self.log_path = log_path
         self._log = open(log_path, "w")  # noqa: SIM115 - closed in stop()
-        self.proc = subprocess.Popen(
-            sitl_command(*args),
-            cwd=ROOT,
-            stdout=subprocess.DEVNULL,
-            stderr=self._log,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        )
+        self.proc = spawn(sitl_command(*args), stdout=subprocess.DEVNULL, stderr=self._log)
 
     def log(self) -> str:
         return self.log_path.read_text()
 
     def stop(self, sig: int = signal.SIGTERM) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-        try:
-            code = self.proc.wait(10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            code = self.proc.wait()
+        code = stop(self.proc, timeout_s=10, sig=sig)
         self._log.close()
         return code
 
@@ -220,18 +201,7 @@ def start(tmp_path: Path, *args: str, name: str = "sitl") -> tuple[Sitl, Client]
     """A SITL whose offboard link sends to a fresh Client; waits for its first HEARTBEAT."""
     port = free_udp_port()
     client = Client(port)
-    sitl = Sitl(
-        [
-            "--offboard",
-            f"udpout:127.0.0.1:{port}",
-            "--offboard-source-port",
-            "0",
-            "--gcs",
-            "none",
-            *args,
-        ],
-        tmp_path / f"{name}.log",
-    )
+    sitl = Sitl([*sitl_links(port), *args], tmp_path / f"{name}.log")
     try:
         client.wait("HEARTBEAT", timeout=START_TIMEOUT_S)
     except AssertionError:

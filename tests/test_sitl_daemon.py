@@ -9,10 +9,10 @@ import time
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
-from sitl_harness import HOVER_THRUST, ROOT, Client, sitl_command, start
+from sitl_harness import HOVER_THRUST, Client, start
 
 from mavquad.core.vehicle import load_vehicle
-from mavquad.loopback import free_udp_port
+from mavquad.loopback import ROOT, free_udp_port, sitl_command, sitl_links
 from sitl.autopilot import gains_for_vehicle
 
 ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
@@ -388,7 +388,7 @@ def test_lockstep_advances_one_period_per_echo(tmp_path):
     ],
 )
 def test_bad_arguments_exit_nonzero_with_one_line(tmp_path, args, files, message):
-    vehicle = (ROOT / "mavquad" / "vehicles" / "default.toml").read_text()
+    vehicle = (ROOT / "mavquad" / "core" / "vehicles" / "default.toml").read_text()
     for name, content in files.items():
         text = vehicle.replace("mass_kg = 1.38", "mass_kg = -1.38") if content == "neg" else content
         (tmp_path / name).write_text(text)
@@ -396,7 +396,7 @@ def test_bad_arguments_exit_nonzero_with_one_line(tmp_path, args, files, message
         busy.bind(("0.0.0.0", 0))
         port = str(busy.getsockname()[1])
         argv = [a.format(tmp=tmp_path, busy=port) for a in args]
-        base = ["--offboard", f"udpout:127.0.0.1:{free_udp_port()}", "--gcs", "none"]
+        base = sitl_links(free_udp_port())
         if "--offboard" in argv:
             base = ["--gcs", "none"]
         result = subprocess.run(

@@ -21,10 +21,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
-from sitl_harness import HOVER_THRUST, ROOT, Client, Sender, Sitl, sitl_command, start, wait_stats
+from sitl_harness import HOVER_THRUST, Client, Sender, Sitl, start, wait_stats
 
 from mavquad.core.vehicle import load_vehicle
-from mavquad.loopback import cpu_s, free_udp_port
+from mavquad.loopback import ROOT, cpu_s, free_udp_port, sitl_command, sitl_links, spawn
 from mavquad.sim.physics import Plant
 from sitl.config import SitlConfig
 from sitl.server import SitlServer
@@ -438,8 +438,7 @@ def test_px4_needs_a_new_offboard_switch_after_a_failsafe(tmp_path):
 def test_a_restarted_sitl_starts_from_zero_and_goes_quiet_meanwhile(tmp_path):
     client = Client(free_udp_port())
     source_port = free_udp_port()
-    args = ["--offboard", f"udpout:127.0.0.1:{client.conn.port.getsockname()[1]}"]
-    args += ["--offboard-source-port", str(source_port), "--gcs", "none"]
+    args = sitl_links(client.conn.port.getsockname()[1], source_port)
     first = Sitl(args, tmp_path / "first.log")
     try:
         client.wait("ATTITUDE", lambda m: m.time_boot_ms >= 1500, timeout=15)
@@ -531,10 +530,8 @@ def bad_runs(tmp_path_factory):
     procs = {}
     for name, (args, _) in BAD_CONFIGURATIONS.items():
         argv = [a.format(**paths) for a in args]
-        base = ["--offboard", f"udpout:127.0.0.1:{free_udp_port()}", "--offboard-source-port", "0"]
-        base += ["--gcs", "none"]
-        procs[name] = subprocess.Popen(
-            sitl_command(*base, *argv), cwd=ROOT, stderr=subprocess.PIPE, text=True
+        procs[name] = spawn(
+            sitl_command(*sitl_links(free_udp_port()), *argv), stderr=subprocess.PIPE, text=True
         )
     return {name: (p.wait(30), p.stderr.read()) for name, p in procs.items()}
 

@@ -37,10 +37,16 @@ import mavquad.offboard.flight  # noqa: F401  (the controller daemon's modules, 
 from mavquad.control.config import ControllerConfig
 from mavquad.core.vehicle import load_vehicle
 from mavquad.heap import freeze_heap
-from mavquad.loopback import cpu_s, free_udp_port
+from mavquad.loopback import (
+    ROOT,
+    cpu_s,
+    fly_command,
+    free_udp_port,
+    sitl_command,
+    sitl_links,
+    spawn,
+)
 from mavquad.planning.trajectories import mission, pattern_segments
-
-ROOT = Path(__file__).resolve().parents[1]
 
 TRAJECTORY = "figure8"
 DEADLINE_SHARE = 0.999
@@ -66,23 +72,15 @@ def fly(rate_hz: float, flight_s: float, lockstep: bool = False) -> dict:
     """One SITL + controller pair; the controller's summary plus CPU shares."""
     port = free_udp_port()
     with tempfile.TemporaryDirectory() as log_dir:
-        sitl_cmd = [
-            sys.executable, "-m", "sitl.cli", "--profile", "generic", "--gcs", "none",
-            "--offboard", f"udpout:127.0.0.1:{port}", "--offboard-source-port", "0",
-            "--rate-hz", f"{rate_hz:g}", "--log-level", "warning",
-        ]  # fmt: skip
-        fly_cmd = [
-            sys.executable, "-m", "mavquad.cli", "fly", "--connect", f"udpin:127.0.0.1:{port}",
-            "--controller", "mpc", "--trajectory", TRAJECTORY,
-            "--duration", f"{pattern_seconds(flight_s):.3f}", "--rate-hz", f"{rate_hz:g}",
-            "--log", log_dir,
-        ]  # fmt: skip
-        if lockstep:
-            sitl_cmd.append("--lockstep")
-            fly_cmd.append("--lockstep")
-        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.PIPE, "cwd": ROOT}
-        sitl = subprocess.Popen(sitl_cmd, **quiet, text=True)
-        controller = subprocess.Popen(fly_cmd, **quiet, text=True)
+        rate = ("--rate-hz", f"{rate_hz:g}")
+        sitl_cmd = sitl_command(*sitl_links(port), "--profile", "generic", *rate)
+        sitl_cmd += ["--log-level", "warning", *(["--lockstep"] if lockstep else [])]
+        duration = ("--duration", f"{pattern_seconds(flight_s):.3f}")
+        trajectory = ("--trajectory", TRAJECTORY, *duration, *rate)
+        fly_cmd = fly_command(port, *trajectory, log_dir=log_dir, lockstep=lockstep)
+        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.PIPE, "text": True}
+        sitl = spawn(sitl_cmd, **quiet)
+        controller = spawn(fly_cmd, **quiet)
         csv = Path(log_dir) / "flight.csv"
         window = []  # (wall, controller cpu, sitl cpu) while flying
         deadline = time.monotonic() + flight_s * 3 + 60

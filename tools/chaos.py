@@ -9,7 +9,9 @@ Scenarios, each a real-time helix flight (`mavquad fly --trajectory helix`, gene
   the whole flight: datagrams sent and rejected per kind, RMSE, and whether a daemon died;
 - loss_delay: sitl.relay between them, 20 % loss and 20 ms one-way delay each way;
 - blackout: sitl.relay drops everything for 2 s in flight: the SITL's failsafe reaction time
-  (from the blackout's start to its HOLD heartbeat) and whether the controller takes back over;
+  (from the blackout's start to its HOLD heartbeat) and whether the controller takes back over.
+  Its RMSE is over the pattern's ticks with telemetry only, and says how long it leaves out:
+  while blind the controller sees nothing and the SITL holds on its own;
 - kill9: `kill -9` of the controller while it flies: how many seconds of tlog and CSV were lost
   (the last record on disk against the moment of the kill), and the SITL's hold-then-land.
 """
@@ -25,9 +27,12 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 from pymavlink import mavutil
 
-from mavquad.loopback import free_udp_port, stop
+from mavquad.analysis.flightlog import read_csv
+from mavquad.analysis.metrics import flight_metrics
+from mavquad.loopback import fly_command, free_udp_port, sitl_command, sitl_links, spawn, stop
 from sitl.profiles import GENERIC, Mode
 
 PYTHON = sys.executable
@@ -48,7 +53,7 @@ class Flight:
         self.processes = {}
         self.gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{self.gcs_port}", source_system=255)
         if relay_args:
-            self.processes["relay"] = subprocess.Popen(
+            self.processes["relay"] = spawn(
                 [
                     PYTHON,
                     "-m",
@@ -64,39 +69,14 @@ class Flight:
             )
             self.processes["relay"].stdout.readline()  # {"listening": ...}
         self.relay_started = time.monotonic()
-        self.processes["sitl"] = subprocess.Popen(
-            [
-                PYTHON,
-                "-m",
-                "sitl.cli",
-                "--offboard",
-                f"udpout:127.0.0.1:{vehicle_target}",
-                "--offboard-source-port",
-                str(self.sitl_port),
-                "--gcs",
-                f"udpout:127.0.0.1:{self.gcs_port}",
-                "--gcs-source-port",
-                "0",
-                "--stats-file",
-                str(self.stats_file),
-            ],
+        links = sitl_links(vehicle_target, self.sitl_port, gcs=self.gcs_port)
+        self.processes["sitl"] = spawn(
+            sitl_command(*links, "--stats-file", str(self.stats_file)),
             stdout=(folder / "sitl.log").open("w"),
             stderr=subprocess.STDOUT,
         )
-        self.processes["fly"] = subprocess.Popen(
-            [
-                PYTHON,
-                "-m",
-                "mavquad.cli",
-                "fly",
-                "--connect",
-                f"udpin:127.0.0.1:{self.controller_port}",
-                "--controller",
-                "mpc",
-                "--log",
-                str(folder / "log"),
-                *fly_args,
-            ],
+        self.processes["fly"] = spawn(
+            fly_command(self.controller_port, *fly_args, log_dir=folder / "log"),
             stdout=(folder / "fly.log").open("w"),
             stderr=subprocess.STDOUT,
         )
@@ -132,14 +112,28 @@ class Flight:
         return result
 
 
-def crashed(result: dict) -> int:
-    """Daemons that died on their own: killed by a signal other than our SIGTERM, or an exit
-    code other than 0 (the controller may exit 1 when it lands after losing the vehicle)."""
-    return sum(
-        1
-        for name, code in result["exit_codes"].items()
-        if code is not None and code not in (0, 1 if name == "fly" else 0)
-    )
+def failed(result: dict) -> int:
+    """Daemons that did not end cleanly: an exit code other than 0 (1 is `mavquad fly` giving
+    up on its flight), or killed by a signal other than our SIGTERM, which they exit 0 on."""
+    return sum(1 for code in result["exit_codes"].values() if code != 0)
+
+
+def seen_pattern_rmse(log_dir: Path) -> tuple[float | None, float]:
+    """RMSE (m) over the pattern's ticks that had telemetry, and the pattern time (s) left
+    without such ticks: while blind the controller logs little (the vehicle's clock it ticks
+    on stands still for it) and what it logs repeats the last sample it saw."""
+    summary_path, csv_path = log_dir / "summary.json", log_dir / "flight.csv"
+    if not (summary_path.exists() and csv_path.exists()):
+        return None, 0.0
+    start_s, end_s = json.loads(summary_path.read_text())["pattern"]["span_s"]
+    log = read_csv(csv_path)
+    seen = (log["t"] >= start_s) & (log["t"] < end_s) & (log["safe"] == 0)
+    if np.count_nonzero(seen) < 2:
+        return None, end_s - start_s
+    gaps_s = np.diff(np.concatenate([[start_s], log["t"][seen], [end_s]]))
+    period_s = float(np.median(gaps_s))
+    left_out_s = float(np.sum(gaps_s[gaps_s > 1.5 * period_s] - period_s))
+    return flight_metrics({k: v[seen] for k, v in log.items()})["rmse_m"], left_out_s
 
 
 def scenario_clean(folder: Path) -> dict:
@@ -190,6 +184,7 @@ def scenario_blackout(folder: Path, start_s: float = 14.0, length_s: float = 2.0
     taken_back = bool(back) and back[-1][1:] == flown_again
     result["controller_took_back_over"] = taken_back and code == 0
     result["taken_back_after_hold_s"] = back[-1][0] - holds[0] if taken_back else None
+    result["rmse_m"], result["rmse_left_out_s"] = seen_pattern_rmse(folder / "log")
     return result
 
 
@@ -244,7 +239,7 @@ def run(rate: int, flood_seconds: float) -> dict:
     for name in ("flood", "loss_delay", "blackout"):
         rmse = results[name].get("rmse_m")
         results[name]["rmse_vs_clean"] = rmse / clean if rmse and clean else None
-    results["crashes"] = sum(crashed(r) for r in results.values())
+    results["failures"] = sum(failed(r) for r in results.values())
     return results
 
 
@@ -261,12 +256,12 @@ def table(results: dict) -> str:
         if name == "flood":
             note = f"{sent.get('sent', '?')} datagrams at {sent.get('rate_achieved', '?')}/s"
         if name == "blackout":
-            note = (
-                f"failsafe after {r['failsafe_reaction_s']:.2f} s; took back over: "
-                f"{r['controller_took_back_over']}"
-                if r.get("failsafe_reaction_s")
-                else ""
-            )
+            note = f"RMSE leaves out {r['rmse_left_out_s']:.2f} s without telemetry"
+            if r.get("failsafe_reaction_s"):
+                note += (
+                    f"; failsafe after {r['failsafe_reaction_s']:.2f} s; took back over: "
+                    f"{r['controller_took_back_over']}"
+                )
         lines.append(
             f"| {name} | {rmse * 1e3:.2f} | {'' if ratio is None else f'{ratio:.2f}'} | {note} |"
             if rmse
@@ -277,7 +272,7 @@ def table(results: dict) -> str:
         f"| kill9 | | | tlog lost {k['tlog_seconds_lost']:.2f} s, CSV rows whole: "
         f"{k['csv_rows_whole']}, SITL held then landed: {k['sitl_held_then_landed']} |"
     )
-    lines.append(f"\ncrashes: {results['crashes']}")
+    lines.append(f"\ndaemons that did not exit 0: {results['failures']}")
     lines.append(f"flood sent by kind: {json.dumps(sent.get('by_kind', {}))}")
     lines.append(f"SITL rejected: {json.dumps(rejected.get('rejected', {}))}")
     return "\n".join(lines)
@@ -291,7 +286,7 @@ def main() -> int:
     args = parser.parse_args()
     results = run(args.flood_rate, args.flood_seconds)
     print(json.dumps(results, indent=2, default=str) if args.json else table(results))
-    return 0 if results["crashes"] == 0 else 1
+    return 0 if results["failures"] == 0 else 1
 
 
 if __name__ == "__main__":

@@ -17,10 +17,8 @@ import sys
 from pathlib import Path
 
 from mavquad.control.config import CONTROLLERS
-from mavquad.loopback import free_udp_port, stop
+from mavquad.loopback import fly_command, free_udp_port, sitl_command, sitl_links, spawn, stop
 from sitl.profiles import PROFILES
-
-BIN = Path(sys.executable).parent
 
 
 def main() -> int:
@@ -37,37 +35,22 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     port = free_udp_port()
     lockstep = ["--lockstep"] if args.lockstep else []
-    sitl_cmd = [
-        str(BIN / "mavquad-sitl"),
-        "--profile",
-        args.profile,
-        "--offboard",
-        f"udpout:127.0.0.1:{port}",
-        "--offboard-source-port",
-        "0",
-        "--gcs",
-        args.gcs,
-        *lockstep,
-    ]
-    fly_cmd = [
-        str(BIN / "mavquad"),
-        "fly",
-        "--connect",
-        f"udpin:127.0.0.1:{port}",
-        "--controller",
-        args.controller,
+    sitl_cmd = sitl_command(*sitl_links(port, gcs=args.gcs), "--profile", args.profile, *lockstep)
+    fly_cmd = fly_command(
+        port,
         "--trajectory",
         "demo",
-        "--log",
-        str(out),
-        *lockstep,
-    ]
+        log_dir=out,
+        lockstep=args.lockstep,
+        controller=args.controller,
+    )
     print("$ " + " ".join(sitl_cmd), flush=True)
     with (out / "sitl.log").open("w") as sitl_log:
-        sitl = subprocess.Popen(sitl_cmd, stdout=sitl_log, stderr=subprocess.STDOUT)
+        sitl = spawn(sitl_cmd, stdout=sitl_log, stderr=subprocess.STDOUT)
         try:
             print("$ " + " ".join(fly_cmd), flush=True)
-            flown = subprocess.run(fly_cmd, check=False)
+            flown = spawn(fly_cmd)
+            flown.wait()
         finally:
             stop(sitl, timeout_s=10)
     if flown.returncode != 0:
@@ -76,7 +59,10 @@ def main() -> int:
         )
         return flown.returncode
     plots = subprocess.run(
-        [str(BIN / "mavquad"), "plot", str(out)], capture_output=True, text=True, check=False
+        [sys.executable, "-m", "mavquad.cli", "plot", str(out)],
+        capture_output=True,
+        text=True,
+        check=False,
     )
     print(plots.stdout, end="")
     metrics = json.loads((out / "metrics.json").read_text())
