@@ -19,7 +19,7 @@ from pymavlink.dialects.v20.common import MAVLink_message
 from sitl.profiles import Mode
 from sitl.setpoints import all_finite
 from sitl.simulated_vehicle import Simulator
-from sitl.streams import TICK_MESSAGES, Schedule, Telemetry
+from sitl.streams import TICK_MESSAGES, Schedule, VehicleMessages
 
 ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
 DENIED = mavlink2.MAV_RESULT_DENIED
@@ -69,12 +69,12 @@ class CommandHandler:
     def __init__(
         self,
         sim: Simulator,
-        telemetry: Telemetry,
+        messages: VehicleMessages,
         schedule_of: Callable[[str], Schedule],
         lockstep: bool,
     ) -> None:
         self.sim = sim
-        self.telemetry = telemetry
+        self.messages = messages
         self.schedule_of = schedule_of
         self.lockstep = lockstep
         self._handlers: dict[int, Callable[[Command, str], Reply]] = {
@@ -135,17 +135,17 @@ class CommandHandler:
         if msg_id is None:
             text = f"REQUEST_MESSAGE: bad message id {cmd.params[0]:g}"
             return Reply(DENIED, text, notify=False, kind=_bad(cmd.params[0]))
-        if not self.telemetry.can_build(msg_id):
+        if not self.messages.can_build(msg_id):
             text = f"REQUEST_MESSAGE: message {msg_id} not available"
             return Reply(DENIED, text, notify=False)
-        return Reply(ACCEPTED, then_send=[self.telemetry.message(msg_id)])
+        return Reply(ACCEPTED, then_send=[self.messages.message(msg_id)])
 
     def _capabilities(self, cmd: Command, link: str) -> Reply:
-        return Reply(ACCEPTED, then_send=[self.telemetry.autopilot_version()])
+        return Reply(ACCEPTED, then_send=[self.messages.autopilot_version()])
 
     def _home_position(self, cmd: Command, link: str) -> Reply:
         """GET_HOME_POSITION (deprecated for REQUEST_MESSAGE, still what MAVProxy polls)."""
-        return Reply(ACCEPTED, then_send=[self.telemetry.home_position()])
+        return Reply(ACCEPTED, then_send=[self.messages.home_position()])
 
     # --- flight ------------------------------------------------------------------------------
 

@@ -37,7 +37,7 @@ from sitl.streams import (
     TICK_MESSAGES,
     WALL,
     Schedule,
-    Telemetry,
+    VehicleMessages,
     default_rates_hz,
     statustext_messages,
 )
@@ -66,12 +66,12 @@ class SitlServer:
         self.config = config
         self.profile = PROFILES[config.profile]
         self.sim = Simulator(config, vehicle, self.profile)
-        self.telemetry = Telemetry(self.sim, config, self.profile)
+        self.messages = VehicleMessages(self.sim, config, self.profile)
         self.links: dict[str, MavLink] = {}
         self.schedules: dict[str, Schedule] = {}
         self.counters = Counters()
         self.commands = CommandHandler(
-            self.sim, self.telemetry, self.schedules.__getitem__, config.lockstep
+            self.sim, self.messages, self.schedules.__getitem__, config.lockstep
         )
         self.inbox = Inbox(self)
         self.overruns = 0
@@ -299,7 +299,7 @@ class SitlServer:
     def _send(self, links, msg_id: int) -> None:
         """Build and send one telemetry message; a failure to pack is counted, not raised."""
         try:
-            msg = self.telemetry.message(msg_id)
+            msg = self.messages.message(msg_id)
             for link in links:
                 link.send(msg)
         except Exception as exc:
@@ -336,7 +336,7 @@ class SitlServer:
             logger.log(level, text)
             self.statustext(severity, text)
         commander.messages.clear()
-        heartbeat = self.telemetry.heartbeat()
+        heartbeat = self.messages.heartbeat()
         status = (heartbeat.base_mode, heartbeat.custom_mode, heartbeat.system_status)
         if status != self._status:
             self._status = status
@@ -352,7 +352,7 @@ class SitlServer:
                 for msg_id in self.schedules[name].due(WALL, now):
                     self._send((link,), msg_id)
             if now - self._cpu_mark[0] >= CPU_WINDOW_S:
-                self.telemetry.cpu_share = self._cpu_share(self._cpu_mark)
+                self.messages.cpu_share = self._cpu_share(self._cpu_mark)
                 self._cpu_mark = (now, time.process_time())
             for text in self._counter_texts.due(now, self._rejection_lines()):
                 logger.warning(text)
@@ -422,7 +422,7 @@ class SitlServer:
             **self.counters.as_dict(),
             "links": {name: link.stats.as_dict() for name, link in self.links.items()},
             "overruns": self.overruns,
-            "cpu_share": self.telemetry.cpu_share,
+            "cpu_share": self.messages.cpu_share,
         }
 
     def _write_stats_or_raise(self) -> None:

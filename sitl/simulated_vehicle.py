@@ -28,8 +28,8 @@ from sitl.setpoints import ActuatorSetpoint, AttitudeSetpoint
 
 
 @dataclass(frozen=True)
-class Sample:
-    """What the sensors report at one instant."""
+class SensorReading:
+    """What the sensors report at one instant: the noisy 12-state and its time stamps."""
 
     time_boot_ms: int
     time_usec: int
@@ -83,7 +83,7 @@ class Simulator:
         self._target_yaw = state[5]
         self._mode_changes_seen = -1
         self._velocity_before = self.plant.x[6:9]
-        self._sample: Sample | None = None
+        self._sample: SensorReading | None = None
         self._sample_step = -1
 
     @property
@@ -129,10 +129,10 @@ class Simulator:
 
     # --- what the vehicle reports ------------------------------------------------------------
 
-    def sample(self) -> Sample:
+    def sample(self) -> SensorReading:
         """Sensor readings now (one noise draw per physics step, shared by all messages)."""
         if self._sample is None or self._sample_step != self.steps:
-            self._sample = Sample(
+            self._sample = SensorReading(
                 time_boot_ms=self.time_boot_ms,
                 time_usec=round(self.steps * self.dt_s * 1e6),
                 state=self.noise.measure(self.plant.x),

@@ -157,8 +157,8 @@ def ned_to_global(
     return lat, lon, alt_m - down_m
 
 
-class Telemetry:
-    """Builds the vehicle's messages from the simulator's current sample and modes."""
+class VehicleMessages:
+    """Builds each message the vehicle sends, from the simulator's current reading and modes."""
 
     def __init__(self, sim: Simulator, config: SitlConfig, profile: Profile) -> None:
         self.sim = sim
