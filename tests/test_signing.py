@@ -76,12 +76,18 @@ def assert_keys_not_written(paths: list[Path], *keys: bytes) -> None:
                 assert form not in data, f"a key is in {path.name}"
 
 
+def start_signed(tmp_path: Path, *args: str):
+    """A SITL signing with KEY and writing tmp_path/stats.json: (sitl, client, stats path)."""
+    stats_path = tmp_path / "stats.json"
+    key = ("--signing-key", str(key_file(tmp_path, KEY)))
+    sitl, client = start(tmp_path, *key, "--stats-file", str(stats_path), *args)
+    return sitl, client, stats_path
+
+
 def test_only_the_key_holder_commands_the_vehicle(tmp_path):
-    stats_path, tlogs = tmp_path / "stats.json", tmp_path / "tlogs"
-    sitl, client = start(
-        tmp_path,
-        *("--signing-key", str(key_file(tmp_path, KEY)), "--stats-file", str(stats_path)),
-        *("--tlog-dir", str(tlogs), "--log-level", "debug", "--summary-period-s", "1"),
+    tlogs = tmp_path / "tlogs"
+    sitl, client, stats_path = start_signed(
+        tmp_path, "--tlog-dir", str(tlogs), "--log-level", "debug", "--summary-period-s", "1"
     )
     address = client.sitl_address
     owner, unsigned = Sender(address, KEY), Sender(address)
@@ -155,11 +161,9 @@ def test_only_the_key_holder_commands_the_vehicle(tmp_path):
 
 
 def test_setup_signing_changes_the_key_only_when_allowed(tmp_path):
-    stats_path, tlogs = tmp_path / "stats.json", tmp_path / "tlogs"
-    sitl, client = start(
-        tmp_path,
-        *("--signing-key", str(key_file(tmp_path, KEY)), "--allow-setup-signing"),
-        *("--stats-file", str(stats_path), "--tlog-dir", str(tlogs)),
+    tlogs = tmp_path / "tlogs"
+    sitl, client, stats_path = start_signed(
+        tmp_path, "--allow-setup-signing", "--tlog-dir", str(tlogs)
     )
     address = client.sitl_address
     owner, unsigned, stale = Sender(address, KEY), Sender(address), None
@@ -195,13 +199,10 @@ def test_setup_signing_changes_the_key_only_when_allowed(tmp_path):
 def test_a_packet_captured_on_one_link_is_a_replay_on_the_other(tmp_path):
     """The ground station's signed ARM, captured off the air and sent to the offboard link,
     meets the same replay state there (one per sender's link id, system and component)."""
-    stats_path, gcs_port = tmp_path / "stats.json", free_udp_port()
+    gcs_port = free_udp_port()
     gcs_client = Client(gcs_port)
-    sitl, client = start(
-        tmp_path,
-        *("--gcs", f"udpout:127.0.0.1:{gcs_port}", "--gcs-source-port", "0"),
-        *("--signing-key", str(key_file(tmp_path, KEY)), "--stats-file", str(stats_path)),
-    )
+    gcs = ("--gcs", f"udpout:127.0.0.1:{gcs_port}", "--gcs-source-port", "0")
+    sitl, client, stats_path = start_signed(tmp_path, *gcs)
     senders = []
     try:
         gcs_client.wait("HEARTBEAT", timeout=3)
