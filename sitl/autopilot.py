@@ -268,11 +268,9 @@ class PositionController:
         horizontal = math.hypot(accel[0], accel[1]) * self.mass_kg
         horizontal_max = down * math.tan(g.tilt_max_rad)
         scale = 1.0 if horizontal <= horizontal_max else horizontal_max / horizontal
-        along_b3 = np.array(
-            [-accel[0] * self.mass_kg * scale, -accel[1] * self.mass_kg * scale, down]
-        )
-        magnitude = float(np.linalg.norm(along_b3))
+        along_b3 = (-accel[0] * self.mass_kg * scale, -accel[1] * self.mass_kg * scale, down)
+        magnitude = math.sqrt(sum(c * c for c in along_b3))
         if magnitude > self.thrust_max_n:
-            along_b3 *= self.thrust_max_n / magnitude
+            along_b3 = tuple(c * self.thrust_max_n / magnitude for c in along_b3)
         euler, thrust_n = attitude_and_thrust(along_b3, yaw_sp)
         return quaternion_from_euler(*map(float, euler)), float(thrust_n)

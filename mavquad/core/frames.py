@@ -125,11 +125,9 @@ def attitude_and_thrust(thrust_along_body_z_n, yaw):
     norm = np.sqrt(b1x * b1x + b1y * b1y + b1z * b1z)
     b1x, b1y, b1z = b1x / norm, b1y / norm, b1z / norm
     b2z = b3x * b1y - b3y * b1x  # (b3 × b1)_z
-    # R = [b1 b2 b3]; the extraction of euler_from_rotation, vectorized
-    euler = np.stack(
-        [np.arctan2(b2z, b3z), -np.arcsin(np.clip(b1z, -1.0, 1.0)), np.arctan2(b1y, b1x)],
-        axis=-1,
-    )
+    # R = [b1 b2 b3]; the extraction of euler_from_rotation, vectorized (.T: (3, L) -> (L, 3))
+    pitch = -np.arcsin(np.minimum(np.maximum(b1z, -1.0), 1.0))
+    euler = np.array([np.arctan2(b2z, b3z), pitch, np.arctan2(b1y, b1x)]).T
     return euler, thrust
 
 
