@@ -57,6 +57,17 @@ from mavquad.core.frames import (
 )
 from mavquad.core.mixer import Mixer
 from mavquad.core.vehicle import Vehicle
+from mavquad.mavlink.autopilots import (
+    ARDUCOPTER_MODES,
+    ARDUPILOT_ATTITUDE_P,
+    GENERIC_MODES,
+    PX4_ATTITUDE_P,
+    PX4_AUTO,
+    PX4_AUTO_LAND,
+    PX4_AUTO_LOITER,
+    PX4_OFFBOARD,
+    px4_custom_mode,
+)
 from mavquad.mavlink.link import MavLink
 from mavquad.mavlink.telemetry import AUTOPILOT_COMPONENT
 
@@ -69,9 +80,6 @@ _IGNORE_RATES = (
 _IGNORE_ATTITUDE = mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 _IDENTITY = (1.0, 0.0, 0.0, 0.0)
 _CONTROLS_MIN = np.array([-1.0, -1.0, -1.0, 0.0])  # roll, pitch, yaw torque; thrust
-# the attitude loop's P gains (roll, pitch, yaw; 1/s): parameter names and defaults
-PX4_ATTITUDE_P = {"MC_ROLL_P": 6.5, "MC_PITCH_P": 6.5, "MC_YAW_P": 2.8}
-ARDUPILOT_ATTITUDE_P = {"ATC_ANG_RLL_P": 4.5, "ATC_ANG_PIT_P": 4.5, "ATC_ANG_YAW_P": 4.5}
 
 
 @dataclass(frozen=True)
@@ -91,45 +99,46 @@ class Autopilot:
     land_params: tuple[float, float]
 
 
+_GENERIC, _ARDUCOPTER = GENERIC_MODES, ARDUCOPTER_MODES
 AUTOPILOTS = {
     mavlink2.MAV_AUTOPILOT_GENERIC: Autopilot(
         "generic",
         "actuator",
         "EXTERNAL",
-        (1, 0),
-        1,
+        (_GENERIC["EXTERNAL"], 0),
+        _GENERIC["EXTERNAL"],
         True,
-        PX4_ATTITUDE_P,  # mavquad-sitl's
+        PX4_ATTITUDE_P,  # mavquad-sitl's gains are named as PX4's
         "HOLD",
-        (2, 0),
+        (_GENERIC["HOLD"], 0),
         "LAND",
-        (3, 0),
+        (_GENERIC["LAND"], 0),
     ),
     mavlink2.MAV_AUTOPILOT_PX4: Autopilot(
         "px4",
         "rates",
         "OFFBOARD",
-        (6, 0),
-        6 << 16,
+        (PX4_OFFBOARD, 0),
+        px4_custom_mode(PX4_OFFBOARD),
         False,
         PX4_ATTITUDE_P,
         "AUTO.LOITER",
-        (4, 3),
+        (PX4_AUTO, PX4_AUTO_LOITER),
         "AUTO.LAND",
-        (4, 6),
+        (PX4_AUTO, PX4_AUTO_LAND),
     ),
     mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA: Autopilot(
         "ardupilot",
         "rates",
         "GUIDED_NOGPS",
-        (20, 0),
-        20,
+        (_ARDUCOPTER["GUIDED_NOGPS"], 0),
+        _ARDUCOPTER["GUIDED_NOGPS"],
         False,
         ARDUPILOT_ATTITUDE_P,
         "LOITER",
-        (5, 0),
+        (_ARDUCOPTER["LOITER"], 0),
         "LAND",
-        (9, 0),
+        (_ARDUCOPTER["LAND"], 0),
     ),
 }
 
