@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mavquad.core.dynamics import NX
+from mavquad.core.frames import wrap_angle
 from mavquad.core.linear import DiscreteModel
 from mavquad.core.mixer import Mixer
 
@@ -73,7 +74,7 @@ def model_reference(model: DiscreteModel, tau_m_s: float, ref_state, ref_wrench,
 def state_error(x: np.ndarray, x_ref: np.ndarray) -> np.ndarray:
     """x - x_ref with the yaw difference wrapped to (-π, π]."""
     error = x - x_ref
-    error[..., 5] = (error[..., 5] + np.pi) % (2 * np.pi) - np.pi
+    error[..., 5] = wrap_angle(error[..., 5])
     return error
 
 

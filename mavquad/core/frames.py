@@ -165,12 +165,12 @@ def to_heading_frame(states: np.ndarray, heading_rad: float) -> np.ndarray:
     """States (..., >= 12) from NED into the heading frame: x, y and vx, vy turned by -heading,
     yaw measured from the heading; roll, pitch, z and body rates are unchanged."""
     out = turn_xy_pairs(states, STATE_XY_PAIRS, -heading_rad)
-    out[..., 5] = (out[..., 5] - heading_rad + math.pi) % (2 * math.pi) - math.pi
+    out[..., 5] = wrap_angle(out[..., 5] - heading_rad)
     return out
 
 
 def from_heading_frame(states: np.ndarray, heading_rad: float) -> np.ndarray:
     """Inverse of to_heading_frame (yaw wrapped to (-π, π])."""
     out = turn_xy_pairs(states, STATE_XY_PAIRS, heading_rad)
-    out[..., 5] = (out[..., 5] + heading_rad + math.pi) % (2 * math.pi) - math.pi
+    out[..., 5] = wrap_angle(out[..., 5] + heading_rad)
     return out

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from mavquad.core.dynamics import NX, derivative
-from mavquad.core.frames import STATE_XY_PAIRS, turn_xy_pairs
+from mavquad.core.dynamics import NX, derivative, rk4_step
+from mavquad.core.frames import STATE_XY_PAIRS, turn_xy_pairs, wrap_angle
 from mavquad.core.linear import DiscreteModel
 from mavquad.core.vehicle import Vehicle
 
@@ -40,14 +40,6 @@ class NoiseLevels:
         return np.repeat(
             [self.position_m, self.attitude_rad, self.velocity_mps, self.rate_radps], 3
         ).clip(min=1e-4)
-
-
-def _rk4(x, wrench, force, dt, mass, inertia):
-    k1 = np.array(derivative(x, wrench, force, mass, inertia))
-    k2 = np.array(derivative(x + 0.5 * dt * k1, wrench, force, mass, inertia))
-    k3 = np.array(derivative(x + 0.5 * dt * k2, wrench, force, mass, inertia))
-    k4 = np.array(derivative(x + dt * k3, wrench, force, mass, inertia))
-    return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 class _Propagator:
@@ -76,7 +68,10 @@ class _Propagator:
             delivered = 0.5 * (delivered + x[lag])
         else:
             delivered = wrench_command
-        x[:NX] = _rk4(x[:NX], delivered, force_ned, model.dt_s, self.mass_kg, self.inertia)
+        mass, inertia = self.mass_kg, self.inertia
+        x[:NX] = rk4_step(
+            lambda s: derivative(s, delivered, force_ned, mass, inertia), x[:NX], model.dt_s
+        )
         return x
 
 
@@ -165,7 +160,7 @@ class KalmanEstimator(_Propagator):
         if measurement is not None:
             innovation = measurement[self.measured] - self.c @ z
             if self.yaw_row is not None:
-                innovation[self.yaw_row] = (innovation[self.yaw_row] + np.pi) % (2 * np.pi) - np.pi
+                innovation[self.yaw_row] = wrap_angle(innovation[self.yaw_row])
             self.position_innovation_m = float(np.linalg.norm(innovation[self.position_rows]))
             heading = z[5]
             innovation = turn_xy_pairs(innovation, self._measured_pairs, -heading)

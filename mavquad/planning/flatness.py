@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mavquad.core.frames import wrap_angle
+from mavquad.core.frames import attitude_and_thrust, wrap_angle
 from mavquad.core.vehicle import GRAVITY_MPS2, Vehicle
 
 
@@ -51,29 +51,6 @@ class Reference:
             state[:, 3:5] = euler[:, :2]
             wrench[:, 0] = thrust
         return state, wrench, self.wrench_rate[idx]
-
-
-def attitude_and_thrust(thrust_vector_n: np.ndarray, yaw: np.ndarray):
-    """ZYX Euler angles (L, 3) and thrust (L,) that point body -z along each thrust vector.
-
-    Body z is b3 = thrust vector / |thrust vector|; ZYX yaw ψ keeps body x perpendicular to
-    the horizontal y_c = (-sin ψ, cos ψ, 0), so b1 = y_c × b3 / |y_c × b3|.  Written by
-    components: this runs every control tick on the preview window.
-    """
-    tx, ty, tz = thrust_vector_n[:, 0], thrust_vector_n[:, 1], thrust_vector_n[:, 2]
-    thrust = np.sqrt(tx * tx + ty * ty + tz * tz)
-    b3x, b3y, b3z = tx / thrust, ty / thrust, tz / thrust
-    cy, sy = np.cos(yaw), np.sin(yaw)
-    # y_c × b3 with y_c = (-sy, cy, 0)
-    b1x, b1y, b1z = cy * b3z, sy * b3z, -sy * b3y - cy * b3x
-    norm = np.sqrt(b1x * b1x + b1y * b1y + b1z * b1z)
-    b1x, b1y, b1z = b1x / norm, b1y / norm, b1z / norm
-    b2z = b3x * b1y - b3y * b1x  # (b3 × b1)_z
-    # R = [b1 b2 b3]; the same extraction as frames.euler_from_rotation, vectorized
-    euler = np.column_stack(
-        [np.arctan2(b2z, b3z), -np.arcsin(np.clip(b1z, -1.0, 1.0)), np.arctan2(b1y, b1x)]
-    )
-    return euler, thrust
 
 
 def coordinated_yaw(thrust_vector_n, jerk, yaw_cmd, yaw_rate_cmd, mass_kg, dt_s, return_s):

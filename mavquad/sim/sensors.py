@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from mavquad.core.frames import wrap_angle
+
 STATE_SIZE = 12
 YAW_INDEX = 5
 _KEYS = ("sigma_position_m", "sigma_velocity_mps", "sigma_attitude_rad", "sigma_rate_radps")
@@ -70,8 +72,5 @@ class SensorNoise:
         if x.shape != (STATE_SIZE,):
             raise ValueError(f"state must have shape ({STATE_SIZE},), got {x.shape}")
         y = x + self.sigmas * self._rng.standard_normal(STATE_SIZE)
-        yaw = float(y[YAW_INDEX])
-        if not -math.pi < yaw <= math.pi:
-            wrapped = math.remainder(yaw, 2.0 * math.pi)  # exact, in [-pi, pi]
-            y[YAW_INDEX] = math.pi if wrapped <= -math.pi else wrapped
+        y[YAW_INDEX] = wrap_angle(float(y[YAW_INDEX]))
         return y
