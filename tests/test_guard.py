@@ -11,7 +11,6 @@ import tomllib
 
 import numpy as np
 import pytest
-from sitl_harness import ROOT
 from test_integration import fly_command, start_sitl
 
 from mavquad.analysis.flightlog import read_csv
@@ -19,7 +18,7 @@ from mavquad.control.common import ControlOutput
 from mavquad.core.frames import tilt_rad
 from mavquad.core.vehicle import builtin_vehicles
 from mavquad.guard import Guard, GuardLimits
-from mavquad.loopback import free_udp_port, stop
+from mavquad.loopback import ROOT, free_udp_port, stop
 
 DT_S = 0.01
 TILT_MAX = math.radians(45.0)
@@ -140,9 +139,24 @@ def test_a_wind_the_vehicle_cannot_hold_trips_the_guard(tmp_path):
     assert _within_bounds_or_tripped(*flight) == "tripped"
 
 
-def test_a_controller_with_twice_the_mass_stays_within_bounds_or_trips(tmp_path):
+def test_a_controller_file_with_twice_the_mass_is_refused_before_take_off(tmp_path):
+    """Its thrust-to-weight is 1: the plan check knows before take-off that it cannot fly."""
     vehicle = _vehicle_file(tmp_path, mass_kg=2 * 1.38)
-    flight = _flight(tmp_path, (), ("--duration", "3", "--vehicle", vehicle))
+    done = subprocess.run(
+        fly_command(free_udp_port(), tmp_path / "log", "hover", True, "--vehicle", vehicle),
+        capture_output=True,
+        text=True,
+        timeout=FLY_TIMEOUT_S,
+        check=False,
+    )
+    assert done.returncode == 2
+    assert done.stderr.strip().count("\n") == 0 and "cannot fly it" in done.stderr
+
+
+def test_a_plant_half_again_heavier_than_the_file_stays_within_bounds_or_trips(tmp_path):
+    """The vehicle weighs 1.5 times what the controller's file says (thrust-to-weight 1.33)."""
+    heavy = _vehicle_file(tmp_path, mass_kg=1.5 * 1.38)
+    flight = _flight(tmp_path, ("--vehicle", heavy), ("--duration", "3"))
     assert _within_bounds_or_tripped(*flight) in ("within", "tripped")
 
 

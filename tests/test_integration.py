@@ -16,50 +16,23 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from mavquad.loopback import free_udp_port, stop
+from mavquad import loopback
+from mavquad.loopback import free_udp_port, sitl_command, sitl_links, spawn, stop
 
 PYTHON = sys.executable
 
 
 def start_sitl(port: int, profile: str, lockstep: bool, gcs_port: int | None = None, *extra):
-    gcs = f"udpout:127.0.0.1:{gcs_port}" if gcs_port else "none"
-    command = [
-        PYTHON,
-        "-m",
-        "sitl.cli",
-        "--profile",
-        profile,
-        "--offboard",
-        f"udpout:127.0.0.1:{port}",
-        "--offboard-source-port",
-        "0",
-        "--gcs",
-        gcs,
-        "--gcs-source-port",
-        "0",
-        *(["--lockstep"] if lockstep else []),
-        *extra,
-    ]
-    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    """mavquad-sitl sending to 127.0.0.1:port, its log (stdout and stderr) piped."""
+    flags = ["--profile", profile, *sitl_links(port, 0, gcs_port)]
+    command = sitl_command(*flags, *(["--lockstep"] if lockstep else []), *extra)
+    return spawn(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
 def fly_command(port: int, log_dir, trajectory: str, lockstep: bool, *extra):
-    return [
-        PYTHON,
-        "-m",
-        "mavquad.cli",
-        "fly",
-        "--connect",
-        f"udpin:127.0.0.1:{port}",
-        "--controller",
-        "mpc",
-        "--trajectory",
-        trajectory,
-        "--log",
-        str(log_dir),
-        *(["--lockstep"] if lockstep else []),
-        *extra,
-    ]
+    return loopback.fly_command(
+        port, "--trajectory", trajectory, *extra, log_dir=log_dir, lockstep=lockstep
+    )
 
 
 def fly(tmp_path, profile: str, trajectory: str, lockstep: bool, *extra) -> tuple[dict, dict]:
