@@ -8,41 +8,59 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
+from importlib.metadata import version
 from pathlib import Path
 
 EXIT_USAGE = 2
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but an error is one line naming the fix (no usage block)."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USAGE, f"mavquad: error: {message} (see {self.prog} --help)\n")
+
+
 def _experiment(args) -> int:
-    from mavquad.analysis.experiments import NAMES, run_all, run_experiment
+    from mavquad.analysis.experiments import NAMES, run_experiment
     from mavquad.analysis.tables import table_ii, table_iii
     from mavquad.core.vehicle import load_vehicle
 
+    if args.name not in (*NAMES, "all"):
+        raise ValueError(f"unknown experiment {args.name!r}: choose from {', '.join(NAMES)}, all")
     controllers = ("mpc", "lqr") if args.controller == "both" else (args.controller,)
     out = Path(args.out)
-    if args.name == "all":
-        results = run_all(out, args.vehicle, args.seed, controllers)
-        summary = (
-            "Table II: step to (1, 1, 1) m\n\n" + table_ii(results) + "\n\n"
-            "Table III, measured\n\n" + table_iii(results) + "\n"
-        )
-        (out / "summary.md").write_text(summary)
-        (out / "summary.json").write_text(json.dumps(results, indent=2))
-        print(summary)
-        print(f"wrote {out}/<experiment>/ (metrics.json, CSV, PNG) and {out}/summary.md")
+    vehicle = load_vehicle(args.vehicle)
+    names = NAMES if args.name == "all" else (args.name,)
+    results = {}
+    for number, name in enumerate(names, 1):
+        print(f"mavquad: experiment {number}/{len(names)}: {name} ...", file=sys.stderr, flush=True)
+        started_s = time.monotonic()
+        results[name] = run_experiment(name, out, vehicle, args.seed, controllers)
+        took_s = time.monotonic() - started_s
+        print(f"mavquad: experiment {name} done in {took_s:.1f} s", file=sys.stderr, flush=True)
+    if args.name != "all":
+        print(json.dumps(results[args.name]["runs"], indent=2))
+        print(f"wrote {out / args.name}")
         return 0
-    if args.name not in NAMES:
-        raise ValueError(f"unknown experiment {args.name!r}: choose from {', '.join(NAMES)}, all")
-    result = run_experiment(args.name, out, load_vehicle(args.vehicle), args.seed, controllers)
-    print(json.dumps(result["runs"], indent=2))
-    print(f"wrote {out / args.name}")
+    summary = (
+        "Table II: step to (1, 1, 1) m\n\n" + table_ii(results) + "\n\n"
+        "Table III, measured\n\n" + table_iii(results) + "\n"
+    )
+    (out / "summary.md").write_text(summary)
+    (out / "summary.json").write_text(json.dumps(results, indent=2))
+    print(summary)
+    print(f"wrote {out}/<experiment>/ (metrics.json, CSV, PNG) and {out}/summary.md")
     return 0
 
 
 def _report(args) -> int:
-    from mavquad.analysis.report import report
+    from mavquad.analysis.report import report, report_text
 
-    print(json.dumps(report(Path(args.log_dir)), indent=2))
+    log_dir = Path(args.log_dir)
+    metrics = report(log_dir)
+    print(json.dumps(metrics, indent=2) if args.json else report_text(log_dir, metrics))
     return 0
 
 
@@ -61,7 +79,8 @@ def _fly(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mavquad", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="mavquad", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"%(prog)s {version('mavquad')}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     exp = sub.add_parser("experiment", help="reproduce the paper's experiments in process")
@@ -72,16 +91,30 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--vehicle", default="default", help="shipped vehicle name or TOML path")
     exp.set_defaults(func=_experiment)
 
-    rep = sub.add_parser("report", help="print metrics.json of a flight log folder")
-    rep.add_argument("log_dir")
+    rep = sub.add_parser(
+        "report",
+        help="the metrics of a flight log folder as a table (writes metrics.json)",
+        description="Metrics of the flights in a log folder: its CSVs, or its .tlog files when "
+        "it has no CSV (mavquad's or any autopilot's), with the lines `mavquad fly` printed "
+        "when it holds that flight's summary.json.",
+    )
+    rep.add_argument("log_dir", help="folder written by mavquad fly (or holding a .tlog)")
+    rep.add_argument("--json", action="store_true", help="print the metrics as JSON instead")
     rep.set_defaults(func=_report)
 
     plot = sub.add_parser("plot", help="write paper-style figures of a flight log folder")
-    plot.add_argument("log_dir")
+    plot.add_argument("log_dir", help="folder written by mavquad fly (or holding a .tlog)")
     plot.set_defaults(func=_plot)
 
-    fly = sub.add_parser("fly", help="fly a MAVLink vehicle offboard (mavquad-sitl, PX4, ...)")
-    from mavquad.offboard.args import add_arguments
+    from mavquad.offboard.args import DESCRIPTION, EXAMPLES, add_arguments
+
+    fly = sub.add_parser(
+        "fly",
+        help="fly a MAVLink vehicle offboard (mavquad-sitl, PX4, ...)",
+        description=DESCRIPTION,
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
 
     add_arguments(fly)
     fly.set_defaults(func=_fly)

@@ -1,4 +1,8 @@
-"""`mavquad fly`'s command line: its flags, their checks, and the flights they start."""
+"""`mavquad fly`'s command line: its flags, their checks, and the flights they start.
+
+Every flag is checked before anything is opened: a bad one ends with one line on stderr
+naming the fix, and exit status 2.
+"""
 
 from __future__ import annotations
 
@@ -10,47 +14,103 @@ import time
 from pathlib import Path
 
 from mavquad.control.config import CONTROLLERS, ControllerConfig
-from mavquad.core.vehicle import load_vehicle
+from mavquad.core.vehicle import builtin_vehicles, load_vehicle
 from mavquad.mavlink.signing import load_key
+from mavquad.mavlink.transports import LinkError, parse_url
 from mavquad.offboard.flight import Flight
 from mavquad.offboard.loop import warn
 from mavquad.offboard.outputs import OUTPUTS
 from mavquad.offboard.summary import summarize
 from mavquad.planning.trajectories import PATTERNS, pattern_segments
 
+DESCRIPTION = """\
+Fly a MAVLink vehicle offboard (mavquad-sitl, PX4, ArduPilot): wait for its heartbeat, arm,
+take off, fly the trajectory with the MPC or LQR controller, land, disarm; write the logs
+(flight.csv, flight.tlog, metrics.json, summary.json) and print a summary."""
+EXAMPLES = """\
+examples:
+  mavquad-sitl &              # the built-in SITL; it sends to udp 14540, where fly listens
+  mavquad fly                 # hover 10 s, logs in logs/fly-<date>-<time>
+  mavquad fly --trajectory helix --controller lqr --log out/helix
+  mavquad fly --trajectory waypoints:examples/waypoints.toml
+  mavquad-sitl --lockstep & mavquad fly --lockstep --trajectory figure8   # faster than real time
+  mavquad report out/helix    # that flight's figures again, as a table
+"""
+SYSTEM_IDS = (1, 255)  # a MAVLink system id; 0 is the broadcast address, not a vehicle
+
 
 def add_arguments(parser) -> None:
     parser.add_argument(
-        "--connect", default="udpin:0.0.0.0:14540", help="MAVLink URL (default: %(default)s)"
+        "--connect",
+        type=_connection,
+        default="udpin:0.0.0.0:14540",
+        help="MAVLink connection: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+        "tcpin:HOST:PORT or a serial device /dev/ttyX[,BAUD] (default: %(default)s)",
     )
-    parser.add_argument("--controller", choices=CONTROLLERS, default="mpc")
     parser.add_argument(
-        "--trajectory", default="hover", help=f"one of {', '.join(PATTERNS)} (default: hover)"
+        "--controller",
+        choices=CONTROLLERS,
+        default="mpc",
+        help="mpc (OSQP, with constraints) or lqr (default: %(default)s)",
     )
-    parser.add_argument("--duration", type=float, help="s spent in the pattern (default: its own)")
     parser.add_argument(
-        "--rate-hz", type=float, default=ControllerConfig.rate_hz, help="control loop rate"
+        "--trajectory",
+        default="hover",
+        help=f"one of {', '.join(PATTERNS)}; take-off before it, landing after (default: "
+        "%(default)s)",
+    )
+    parser.add_argument(
+        "--duration",
+        type=_positive("s"),
+        help="s spent in the pattern (default: its own; not for demo, whose parts are fixed)",
+    )
+    parser.add_argument(
+        "--rate-hz",
+        type=_positive("Hz"),
+        default=ControllerConfig.rate_hz,
+        help="control loop rate, Hz (default: %(default)g)",
     )
     parser.add_argument("--log", help="log folder (default: logs/fly-<date>-<time>)")
     parser.add_argument(
         "--output",
         choices=("auto", *OUTPUTS),
         default="auto",
-        help="setpoint message; auto: by autopilot (generic: actuator, PX4, ArduPilot: rates)",
+        help="setpoint message; auto: by autopilot (generic: actuator, PX4, ArduPilot: rates) "
+        "(default: %(default)s)",
     )
-    parser.add_argument("--vehicle", default="default", help="shipped vehicle name or TOML path")
+    parser.add_argument(
+        "--vehicle",
+        default="default",
+        help=f"shipped vehicle ({', '.join(builtin_vehicles())}) or a vehicle TOML path "
+        "(default: %(default)s)",
+    )
     parser.add_argument(
         "--lockstep", action="store_true", help="one tick per telemetry sample, echoing its time"
     )
-    parser.add_argument("--takeoff-altitude-m", type=float, default=1.0)
-    parser.add_argument("--heartbeat-timeout-s", type=float, default=10.0)
     parser.add_argument(
-        "--target-system", type=int, default=1, help="the vehicle's system id (also ours)"
+        "--takeoff-altitude-m",
+        type=_positive("m"),
+        default=1.0,
+        help="climb this far above home before the pattern, m (default: %(default)g)",
+    )
+    parser.add_argument(
+        "--heartbeat-timeout-s",
+        type=_positive("s"),
+        default=10.0,
+        help="give up after this long without a heartbeat (before take-off) or telemetry "
+        "(in flight), s (default: %(default)g)",
+    )
+    parser.add_argument(
+        "--target-system",
+        type=_system_id,
+        default=1,
+        help="the vehicle's MAVLink system id, 1..255; also ours (default: %(default)s)",
     )
     parser.add_argument(
         "--telemetry-delay-ms",
-        type=float,
-        help="round-trip delay to compensate, ms (default: measured by TIMESYNC, 0 unanswered)",
+        type=_delay_ms,
+        help="round-trip delay to compensate, ms in [0, 1000) (default: measured by TIMESYNC, "
+        "0 unanswered)",
     )
     parser.add_argument(
         "--attitude-p",
@@ -60,15 +120,83 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument(
         "--max-restarts",
-        type=int,
+        type=_count,
         default=1,
-        help="times a restarted vehicle is taken over again: handshake, then the mission anew",
+        help="times a restarted vehicle is taken over again: handshake, then the mission anew "
+        "(default: %(default)s)",
     )
     parser.add_argument(
         "--signing-key",
         help="MAVLink 2 signing key file (32 bytes or 64 hex digits, mode 600): sign all we "
         "send, drop unsigned or badly signed packets",
     )
+    parser.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no live status line and no progress of waits on stderr (warnings still)",
+    )
+
+
+def _connection(text: str) -> str:
+    """A connection string parse_url accepts (argparse type); kept as text for the link."""
+    try:
+        parse_url(text)
+    except LinkError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def _number(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"want a finite number, got {text!r}")
+    return value
+
+
+def _positive(unit: str):
+    """argparse type: a finite number > 0 in unit."""
+
+    def positive(text: str) -> float:
+        value = _number(text)
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"must be > 0 {unit}, got {text}")
+        return value
+
+    return positive
+
+
+def _delay_ms(text: str) -> float:
+    value = _number(text)
+    if not 0 <= value < 1000:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1000) ms, got {text}")
+    return value
+
+
+def _integer(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+
+
+def _system_id(text: str) -> int:
+    value = _integer(text)
+    low, high = SYSTEM_IDS
+    if not low <= value <= high:
+        raise argparse.ArgumentTypeError(
+            f"must be {low}..{high} (0 is MAVLink's broadcast, not a vehicle), got {value}"
+        )
+    return value
+
+
+def _count(text: str) -> int:
+    value = _integer(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
 
 
 def _gains(text: str) -> tuple[float, float, float]:
@@ -82,21 +210,31 @@ def _gains(text: str) -> tuple[float, float, float]:
     return gains
 
 
+def _log_folder(text: str | None) -> Path:
+    """The log folder, created; ValueError naming the flag if it cannot be."""
+    log_dir = Path(text or time.strftime("logs/fly-%Y%m%d-%H%M%S"))
+    try:
+        log_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        reason = (exc.strerror or str(exc)).lower()
+        raise ValueError(
+            f"--log {log_dir}: cannot create the folder ({reason}): give --log a folder that "
+            "can be created and written"
+        ) from None
+    return log_dir
+
+
 def run_from_args(args) -> int:
-    if not args.takeoff_altitude_m > 0:
-        raise ValueError("--takeoff-altitude-m must be > 0")
-    if not args.heartbeat_timeout_s > 0:
-        raise ValueError("--heartbeat-timeout-s must be > 0")
-    if args.telemetry_delay_ms is not None and not 0 <= args.telemetry_delay_ms < 1000:
-        raise ValueError("--telemetry-delay-ms must be in [0, 1000)")
-    if args.max_restarts < 0:
-        raise ValueError("--max-restarts must be >= 0")
+    if args.duration is not None and args.trajectory == "demo":
+        raise ValueError(
+            "--duration does not apply to --trajectory demo (its step and helix have fixed "
+            "lengths): drop --duration, or fly one pattern"
+        )
     signing_key = load_key(args.signing_key) if args.signing_key else None
     vehicle = load_vehicle(args.vehicle)
     config = ControllerConfig(controller=args.controller, rate_hz=args.rate_hz)
     pattern = pattern_segments(args.trajectory, vehicle, config, args.duration)
-    log_dir = Path(args.log or time.strftime("logs/fly-%Y%m%d-%H%M%S"))
-    log_dir.mkdir(parents=True, exist_ok=True)
+    log_dir = _log_folder(args.log)
     flight_dir = log_dir
     try:
         for restarts in range(args.max_restarts + 1):
@@ -122,5 +260,3 @@ def run_from_args(args) -> int:
 
 def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
-
-
