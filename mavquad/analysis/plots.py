@@ -1,15 +1,22 @@
-"""Paper-style PNG figures of flight logs: 3-D path, position, attitude and control inputs.
+"""Paper-style PNG figures of flight logs: 3-D path, position and tracking error, attitude,
+control inputs.
 
 Logs are mappings of equal-length numpy columns (NED positions, radians, normalised motor
-commands). Several logs can be overlaid by passing ``{controller_name: log}``; the
-reference is drawn once, black dashed, from the first log that has it. Missing columns
-are skipped, and a figure with nothing to show is not written.
+commands). Several logs can be overlaid by passing ``{controller_name: log}``: each keeps its
+colour, the first is drawn widest and the later ones on top, narrower, so coinciding lines all
+show; the reference is drawn once, thin black dashed over them, from the first log that has
+it.
+The tracking error (mm) shows what the position rows cannot when the lines coincide. Phases
+(take-off, pattern, landing, ...) are shaded; ticks flagged `safe` (telemetry lost: the safe
+command) or `guard` are marked in red. Missing columns are skipped, and a figure with nothing
+to show is not written.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
+from typing import NamedTuple
 
 import matplotlib
 
@@ -18,6 +25,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from mavquad.core.vehicle import GRAVITY_MPS2
+from mavquad.planning.flatness import attitude_and_thrust
+
 Log = Mapping[str, np.ndarray]
 Logs = dict[str, Log]
 
@@ -25,7 +35,20 @@ DPI = 110
 ROW_HEIGHT_IN = 1.9
 INPUT_ROW_HEIGHT_IN = 1.3
 FIG_WIDTH_IN = 8.0
-REF_STYLE = {"color": "black", "linestyle": "--", "linewidth": 1.0}
+# the reference is drawn thin and dashed over the (wider) flight lines, so both always show
+REF_STYLE = {"color": "0.1", "linestyle": (0, (4, 3)), "linewidth": 0.9, "zorder": 10}
+WIDEST_LINE, NARROWEST_LINE = 2.6, 1.0
+PHASE_COLORS = ("0.93", "0.85")  # alternating shades of successive phases
+FLAG_SPANS = {"safe": "safe command (telemetry lost)", "guard": "guard trip"}  # column: label
+
+
+class Phase(NamedTuple):
+    """A named span of a flight (s, on the log's clock)."""
+
+    name: str
+    start_s: float
+    end_s: float
+
 
 # (column, reference column, y label, scale applied to both columns)
 POSITION_ROWS = (
@@ -33,9 +56,15 @@ POSITION_ROWS = (
     ("y", "y_ref", "y (m, east)", 1.0),
     ("z", "z_ref", "altitude (m, up)", -1.0),
 )
+ERROR_ROWS = (  # position minus reference, mm (altitude up, as the rows above)
+    ("error_x", None, "error x (mm)", 1e3),
+    ("error_y", None, "error y (mm)", 1e3),
+    ("error_up", None, "error alt. (mm)", 1e3),
+    ("error_norm", None, "|error| (mm)", 1e3),
+)
 ATTITUDE_ROWS = (
-    ("roll", None, "roll (deg)", np.degrees(1.0)),
-    ("pitch", None, "pitch (deg)", np.degrees(1.0)),
+    ("roll", "roll_ref", "roll (deg)", np.degrees(1.0)),
+    ("pitch", "pitch_ref", "pitch (deg)", np.degrees(1.0)),
     ("yaw", "yaw_ref", "yaw (deg)", np.degrees(1.0)),
 )
 OPENLOOP_POSITION_ROWS = (
@@ -62,6 +91,37 @@ def _as_logs(log_or_logs: Log | Mapping[str, Log]) -> Logs:
     return {"measured": log_or_logs}
 
 
+def with_errors(log: Log) -> Log:
+    """log plus error_x, error_y, error_up, error_norm (m) where it has a position reference."""
+    if not all(c in log for c in ("x", "y", "z", "x_ref", "y_ref", "z_ref")):
+        return log
+    error = np.column_stack([np.asarray(log[a]) - np.asarray(log[f"{a}_ref"]) for a in "xyz"])
+    error[:, 2] *= -1.0  # up, as the altitude row
+    norm = np.linalg.norm(error, axis=1)
+    return {
+        **log,
+        "error_x": error[:, 0],
+        "error_y": error[:, 1],
+        "error_up": error[:, 2],
+        "error_norm": norm,
+    }
+
+
+def with_tilt_reference(log: Log) -> Log:
+    """log plus roll_ref and pitch_ref where it has a position reference but not them: the
+    attitude that points the thrust along m (g - a_ref), a_ref differentiated from it."""
+    if "roll_ref" in log or not all(c in log for c in ("t", "x_ref", "y_ref", "z_ref")):
+        return log
+    t = np.asarray(log["t"], dtype=float)
+    if t.size < 3 or np.any(np.diff(t) <= 0):
+        return log
+    position = np.column_stack([np.asarray(log[f"{a}_ref"], dtype=float) for a in "xyz"])
+    acceleration = np.gradient(np.gradient(position, t, axis=0), t, axis=0)
+    yaw = np.asarray(log.get("yaw_ref", np.zeros_like(t)), dtype=float)
+    euler, _ = attitude_and_thrust(np.array([0.0, 0.0, GRAVITY_MPS2]) - acceleration, yaw)
+    return {**log, "roll_ref": euler[:, 0], "pitch_ref": euler[:, 1]}
+
+
 def _save(fig: plt.Figure, path: Path) -> Path:
     """Write a figure to PNG and close it so repeated plotting does not grow memory."""
     fig.savefig(path, dpi=DPI)
@@ -74,12 +134,26 @@ def _first_with(logs: Logs, *names: str) -> Log | None:
     return next((log for log in logs.values() if all(n in log for n in names)), None)
 
 
+def _line_width(i: int, count: int) -> float:
+    """Widest for the first log, narrowest for the last, so later lines leave earlier visible."""
+    if count == 1:
+        return 1.6
+    return WIDEST_LINE - (WIDEST_LINE - NARROWEST_LINE) * i / (count - 1)
+
+
 def _plot_row(ax: plt.Axes, logs: Logs, row: tuple) -> None:
-    """Draw one time-series row: each log's column plus the reference, if any."""
+    """Draw one time-series row: each log's column over the reference, if any."""
     col, ref_col, label, scale = row
     for i, (name, log) in enumerate(logs.items()):
         if col in log:
-            ax.plot(log["t"], scale * np.asarray(log[col]), color=f"C{i}", label=name)
+            ax.plot(
+                log["t"],
+                scale * np.asarray(log[col]),
+                color=f"C{i}",
+                label=name,
+                linewidth=_line_width(i, len(logs)),
+                zorder=2 + i,
+            )
     ref_log = _first_with(logs, "t", ref_col) if ref_col else None
     if ref_log is not None:
         ax.plot(ref_log["t"], scale * np.asarray(ref_log[ref_col]), label="reference", **REF_STYLE)
@@ -87,72 +161,179 @@ def _plot_row(ax: plt.Axes, logs: Logs, row: tuple) -> None:
     ax.grid(True, alpha=0.3)
 
 
-def _legend_once(axes: np.ndarray) -> None:
-    """Put a single legend on the first axis showing more than one labelled line."""
-    ax = next((a for a in axes if len(a.get_legend_handles_labels()[1]) > 1), None)
-    if ax is not None:
-        ax.legend(loc="upper right", fontsize="small")
+def _flag_spans(log: Log) -> list[Phase]:
+    """Runs of ticks with a FLAG_SPANS column set, as phases named by their label."""
+    spans = []
+    t = np.asarray(log.get("t", []), dtype=float)
+    for column, label in FLAG_SPANS.items():
+        if column not in log or t.size == 0:
+            continue
+        flagged = np.asarray(log[column]) > 0
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], flagged.astype(int), [0]])))
+        spans += [
+            Phase(label, t[a], t[b - 1]) for a, b in zip(edges[::2], edges[1::2], strict=True)
+        ]
+    return spans
+
+
+def _mark_phases(axes, phases: list[Phase], flags: list[Phase]) -> None:
+    """Shade phases on every axis, name them above the top one; mark flagged spans in red."""
+    for i, phase in enumerate(phases):
+        for ax in axes:
+            ax.axvspan(phase.start_s, phase.end_s, color=PHASE_COLORS[i % 2], zorder=0, lw=0)
+        axes[0].text(
+            (phase.start_s + phase.end_s) / 2,
+            1.02,
+            phase.name,
+            transform=axes[0].get_xaxis_transform(),
+            ha="center",
+            va="bottom",
+            fontsize="small",
+            color="0.3",
+        )
+    labelled = set()
+    for flag in flags:
+        label = None if flag.name in labelled else flag.name
+        labelled.add(flag.name)
+        for j, ax in enumerate(axes):
+            ax.axvspan(
+                flag.start_s,
+                max(flag.end_s, flag.start_s + 1e-3),
+                color="tab:red",
+                alpha=0.25,
+                zorder=0,
+                lw=0,
+                label=label if j == 0 else None,
+            )
+
+
+def _legend(fig: plt.Figure, axes) -> None:
+    """One legend below the axes, outside them, so it never covers a curve."""
+    handles, labels = {}, {}
+    for ax in axes:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(label, handle)
+            labels[label] = label
+    if len(handles) > 1:
+        fig.legend(
+            handles.values(),
+            labels.values(),
+            loc="outside lower center",
+            ncol=min(len(handles), 5),
+            fontsize="small",
+            frameon=False,
+        )
 
 
 def _time_figure(
-    logs: Logs, rows: tuple, title: str | None, path: Path, row_height_in: float = ROW_HEIGHT_IN
+    logs: Logs,
+    rows: tuple,
+    title: str | None,
+    path: Path,
+    phases: list[Phase],
+    row_height_in: float = ROW_HEIGHT_IN,
 ) -> Path | None:
     """Stacked time-series figure of the rows any log has data for; None if there are none."""
+    fig = time_figure(logs, rows, title, phases, row_height_in)
+    return None if fig is None else _save(fig, path)
+
+
+def time_figure(
+    logs: Logs,
+    rows: tuple,
+    title: str | None,
+    phases: list[Phase],
+    row_height_in: float = ROW_HEIGHT_IN,
+) -> plt.Figure | None:
+    """The figure _time_figure writes (open: the caller saves or closes it)."""
     rows = tuple(r for r in rows if any(r[0] in log for log in logs.values()))
     if not rows:
         return None
     fig, axes = plt.subplots(
-        len(rows), 1, sharex=True, squeeze=False, figsize=(FIG_WIDTH_IN, row_height_in * len(rows))
+        len(rows),
+        1,
+        sharex=True,
+        squeeze=False,
+        layout="constrained",
+        figsize=(FIG_WIDTH_IN, row_height_in * len(rows) + 0.6),
     )
-    for ax, row in zip(axes[:, 0], rows, strict=True):
+    axes = axes[:, 0]
+    for ax, row in zip(axes, rows, strict=True):
         _plot_row(ax, logs, row)
-    _legend_once(axes[:, 0])
-    axes[-1, 0].set_xlabel("time (s)")
+    first = next(iter(logs.values()))
+    _mark_phases(axes, phases, _flag_spans(first))
+    _legend(fig, axes)
+    axes[-1].set_xlabel("time (s)")
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    return _save(fig, path)
+    return fig
 
 
 def _path3d_figure(logs: Logs, title: str | None, path: Path) -> Path | None:
-    """3-D trajectory (north, east, altitude up) with the dashed reference path."""
+    """3-D trajectory (north, east, altitude up) over the dashed reference path; the start of
+    each flight and the reference's final setpoint are marked and named in the legend."""
     if _first_with(logs, "x", "y", "z") is None:
         return None
     fig = plt.figure(figsize=(7.0, 6.0))
     ax = fig.add_subplot(projection="3d")
     for i, (name, log) in enumerate(logs.items()):
         if all(c in log for c in ("x", "y", "z")):
-            ax.plot(log["x"], log["y"], -np.asarray(log["z"]), color=f"C{i}", label=name)
+            x, y, alt = np.asarray(log["x"]), np.asarray(log["y"]), -np.asarray(log["z"])
+            width = _line_width(i, len(logs))
+            ax.plot(x, y, alt, color=f"C{i}", label=name, linewidth=width)
+            ax.scatter(
+                x[:1],
+                y[:1],
+                alt[:1],
+                color=f"C{i}",
+                marker="o",
+                label=f"{name}: start" if len(logs) > 1 else "start",
+            )
     ref = _first_with(logs, "x_ref", "y_ref", "z_ref")
     if ref is not None:
         ref_alt = -np.asarray(ref["z_ref"])
-        # The final setpoint is marked so a constant (single-point) reference stays visible.
         ax.plot(ref["x_ref"], ref["y_ref"], ref_alt, label="reference", **REF_STYLE)
-        ax.scatter(ref["x_ref"][-1], ref["y_ref"][-1], ref_alt[-1], color="black", marker="x")
+        # marked so that a constant (single-point) reference stays visible
+        ax.scatter(
+            ref["x_ref"][-1],
+            ref["y_ref"][-1],
+            ref_alt[-1],
+            color="black",
+            marker="x",
+            label="final setpoint",
+        )
     ax.set_xlabel("x (m, north)")
     ax.set_ylabel("y (m, east)")
     ax.set_zlabel("altitude (m, up)")
-    ax.legend(loc="best", fontsize="small")
+    ax.legend(loc="upper left", fontsize="small")
     if title:
         ax.set_title(title)
     return _save(fig, path)
 
 
 def plot_flight(
-    log_or_logs: Log | Mapping[str, Log], out_dir: str | Path, title: str | None = None
+    log_or_logs: Log | Mapping[str, Log],
+    out_dir: str | Path,
+    title: str | None = None,
+    phases: list[Phase] | None = None,
 ) -> list[Path]:
-    """Write path3d.png, position.png, attitude.png and inputs.png; return the paths written.
+    """Write path3d.png, position.png (with the tracking error), attitude.png and inputs.png;
+    return the paths written.
 
-    Pass one log, or {controller_name: log} to overlay controllers with a legend.
+    Pass one log, or {controller_name: log} to overlay controllers with a legend; phases
+    (on the logs' clock) are shaded and named.
     """
-    logs = _as_logs(log_or_logs)
+    logs = {
+        name: with_tilt_reference(with_errors(log)) for name, log in _as_logs(log_or_logs).items()
+    }
+    phases = phases or []
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = [
         _path3d_figure(logs, title, out / "path3d.png"),
-        _time_figure(logs, POSITION_ROWS, title, out / "position.png"),
-        _time_figure(logs, ATTITUDE_ROWS, title, out / "attitude.png"),
-        _time_figure(logs, INPUT_ROWS, title, out / "inputs.png", INPUT_ROW_HEIGHT_IN),
+        _time_figure(logs, POSITION_ROWS + ERROR_ROWS, title, out / "position.png", phases, 1.5),
+        _time_figure(logs, ATTITUDE_ROWS, title, out / "attitude.png", phases),
+        _time_figure(logs, INPUT_ROWS, title, out / "inputs.png", phases, INPUT_ROW_HEIGHT_IN),
     ]
     return [p for p in written if p is not None]
 
