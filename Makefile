@@ -1,6 +1,7 @@
 # mavquad: `make demo` flies the built-in SITL over MAVLink, `make test` runs lint and the tests,
 # `make experiments` reproduces the paper's experiments in process, `make bench` times the MPC.
-# Each creates the virtual environment in .venv and installs the package into it first.
+# Each creates the virtual environment in .venv and installs the package into it first: what it
+# runs needs, and only `make test` the test extras (pytest, ruff, cvxpy, mavsdk) besides.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -8,23 +9,28 @@ OUT ?= out
 
 .PHONY: demo test experiments bench clean
 
-$(BIN)/.installed: pyproject.toml
+$(BIN)/.installed-run: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e .
+	touch $@
+
+$(BIN)/.installed: $(BIN)/.installed-run
 	$(BIN)/pip install --quiet -e '.[test]'
 	touch $@
 
-demo: $(BIN)/.installed
+demo: $(BIN)/.installed-run
 	$(BIN)/python tools/demo.py --out $(OUT)/demo
 
-experiments: $(BIN)/.installed
+experiments: $(BIN)/.installed-run
 	$(BIN)/mavquad experiment all --out $(OUT)
 
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -q
 
-bench: $(BIN)/.installed
+bench: $(BIN)/.installed-run
 	$(BIN)/python tools/bench_mpc.py --json
 
 clean:
