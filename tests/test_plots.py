@@ -4,7 +4,18 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from mavquad.analysis.plots import plot_flight, plot_openloop
+from mavquad.analysis.plots import (
+    ERROR_ROWS,
+    POSITION_ROWS,
+    Phase,
+    path3d_figure,
+    plot_flight,
+    plot_openloop,
+    time_figure,
+    with_errors,
+    with_tilt_reference,
+)
+from mavquad.core.vehicle import GRAVITY_MPS2
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 FLIGHT_PNGS = {"path3d.png", "position.png", "attitude.png", "inputs.png"}
@@ -100,3 +111,96 @@ def test_openloop_figure(tmp_path):
     path = plot_openloop(log, tmp_path / "ol")
     assert path == tmp_path / "ol" / "openloop.png"
     assert_pngs([path], {"openloop.png"})
+
+
+def _axis(fig, ylabel: str):
+    return next(ax for ax in fig.axes if ax.get_ylabel() == ylabel)
+
+
+def _line(ax, label: str):
+    return next(line for line in ax.get_lines() if line.get_label() == label)
+
+
+def test_error_rows_are_position_minus_reference_in_mm():
+    log = synthetic_log()
+    fig = time_figure({"mpc": with_errors(log)}, POSITION_ROWS + ERROR_ROWS, None, [])
+    try:
+        north = _line(_axis(fig, "error x (mm)"), "mpc").get_ydata()
+        up = _line(_axis(fig, "error alt. (mm)"), "mpc").get_ydata()
+        norm = _line(_axis(fig, "|error| (mm)"), "mpc").get_ydata()
+    finally:
+        plt.close(fig)
+    assert np.allclose(north, 1e3 * (log["x"] - log["x_ref"]))
+    assert np.allclose(up, -1e3 * (log["z"] - log["z_ref"]))  # altitude up, like its row
+    error = np.column_stack([log[a] - log[f"{a}_ref"] for a in "xyz"])
+    assert np.allclose(norm, 1e3 * np.linalg.norm(error, axis=1))
+
+
+def test_tilt_reference_of_a_constant_acceleration():
+    t = np.linspace(0.0, 4.0, 401)
+    acceleration = 2.0  # m/s² north: nose down by atan(a / g)
+    log = {"t": t, "x_ref": 0.5 * acceleration * t**2, "y_ref": 0 * t, "z_ref": 0 * t - 1}
+    tilted = with_tilt_reference(log)
+    inside = slice(2, -2)  # np.gradient is one-sided at the ends
+    assert np.allclose(tilted["pitch_ref"][inside], -np.arctan(acceleration / GRAVITY_MPS2))
+    assert np.allclose(tilted["roll_ref"][inside], 0.0)
+
+
+def test_a_step_reference_gets_no_tilt_reference():
+    log = synthetic_log()  # constant references from t = 0: no motion
+    stepped = {**log, "x_ref": np.where(log["t"] < 5.0, 0.0, 2.0)}
+    assert "roll_ref" not in with_tilt_reference(stepped)
+    assert np.allclose(with_tilt_reference(log)["roll_ref"], 0.0)
+
+
+def test_overlaid_lines_all_show_and_the_reference_is_drawn_on_top():
+    fig = time_figure({"mpc": synthetic_log(), "lqr": synthetic_log()}, POSITION_ROWS, None, [])
+    try:
+        ax = _axis(fig, "x (m, north)")
+        mpc, lqr, ref = _line(ax, "mpc"), _line(ax, "lqr"), _line(ax, "reference")
+        assert mpc.get_linewidth() > lqr.get_linewidth() + 1.5  # mpc shows around lqr
+        assert mpc.get_alpha() < 1 and lqr.get_alpha() == 1
+        assert ref.get_zorder() > max(mpc.get_zorder(), lqr.get_zorder())
+        assert ref.get_linewidth() < lqr.get_linewidth()
+        assert all(ax.get_legend() is None for ax in fig.axes) and len(fig.legends) == 1
+    finally:
+        plt.close(fig)
+
+
+def test_each_different_reference_is_drawn_once():
+    other = synthetic_log()
+    other["x_ref"] = other["x_ref"] + 1.0
+    logs = {"a": synthetic_log(), "b": synthetic_log(), "c": other}
+    fig = time_figure(logs, POSITION_ROWS, None, [])
+    try:
+        labels = [line.get_label() for line in _axis(fig, "x (m, north)").get_lines()]
+    finally:
+        plt.close(fig)
+    assert labels.count("reference") == 1 and labels.count("reference (c)") == 1
+    assert "reference (b)" not in labels
+
+
+def test_phases_named_and_safe_ticks_marked():
+    log = synthetic_log()
+    log["safe"] = ((log["t"] > 12.0) & (log["t"] < 13.0)).astype(float)
+    phases = [Phase("take-off", 0.0, 3.0), Phase("helix", 3.0, 15.0), Phase("landing", 15.0, 20.0)]
+    fig = time_figure({"flight": log}, POSITION_ROWS, None, phases)
+    try:
+        top = fig.axes[0]
+        assert [text.get_text() for text in top.texts] == ["take-off", "helix", "landing"]
+        legend = [text.get_text() for text in fig.legends[0].get_texts()]
+        assert "safe command (telemetry lost)" in legend
+        marked = [p for p in top.patches if p.get_label() == "safe command (telemetry lost)"]
+        x0, x1 = marked[0].get_x(), marked[0].get_x() + marked[0].get_width()
+        assert 12.0 <= x0 < 12.1 and 12.9 < x1 <= 13.0
+    finally:
+        plt.close(fig)
+
+
+def test_3d_markers_are_named():
+    fig = path3d_figure({"mpc": synthetic_log(), "lqr": synthetic_log(lag_s=1.0)}, "step")
+    try:
+        legend = [text.get_text() for text in fig.axes[0].get_legend().get_texts()]
+    finally:
+        plt.close(fig)
+    assert legend == ["mpc", "start", "lqr", "reference", "final setpoint"]

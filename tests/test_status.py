@@ -106,5 +106,6 @@ def test_progress_at_most_once_a_period_and_not_for_short_waits():
     for tenth in range(0, 61):  # a new wait, of 6 s: its own first line at 5 s
         progress("a heartbeat on udpin:0.0.0.0:14540", tenth / 10, 60.0)
     assert stream.getvalue().splitlines() == [
-        f"mavquad: waiting for a heartbeat on udpin:0.0.0.0:14540: {PROGRESS_PERIOD_S:.0f} s of 60 s"
+        f"mavquad: waiting for a heartbeat on udpin:0.0.0.0:14540: {PROGRESS_PERIOD_S:.0f} s of "
+        "60 s"
     ]

@@ -37,8 +37,12 @@ INPUT_ROW_HEIGHT_IN = 1.3
 FIG_WIDTH_IN = 8.0
 # the reference is drawn thin and dashed over the (wider) flight lines, so both always show
 REF_STYLE = {"color": "0.1", "linestyle": (0, (4, 3)), "linewidth": 0.9, "zorder": 10}
-WIDEST_LINE, NARROWEST_LINE = 2.6, 1.0
+OTHER_REF_DASHES = ((0, (1, 1.5)), (0, (6, 2, 1, 2)))  # of a second, third reference
+WIDEST_LINE, NARROWEST_LINE = 3.6, 1.2  # pt: an overlay's first log and its last
+UNDER_ALPHA = 0.55  # of every overlaid log but the last, so the ones beneath show through
 PHASE_COLORS = ("0.93", "0.85")  # alternating shades of successive phases
+# a position reference whose flat attitude tilts beyond this jumps (a step): it has none to draw
+FLAT_TILT_MAX_DEG = 80.0
 FLAG_SPANS = {"safe": "safe command (telemetry lost)", "guard": "guard trip"}  # column: label
 
 
@@ -109,7 +113,8 @@ def with_errors(log: Log) -> Log:
 
 def with_tilt_reference(log: Log) -> Log:
     """log plus roll_ref and pitch_ref where it has a position reference but not them: the
-    attitude that points the thrust along m (g - a_ref), a_ref differentiated from it."""
+    attitude that points the thrust along m (g - a_ref), a_ref differentiated from it; none
+    for a reference that jumps (its flat attitude would tilt beyond FLAT_TILT_MAX_DEG)."""
     if "roll_ref" in log or not all(c in log for c in ("t", "x_ref", "y_ref", "z_ref")):
         return log
     t = np.asarray(log["t"], dtype=float)
@@ -119,6 +124,9 @@ def with_tilt_reference(log: Log) -> Log:
     acceleration = np.gradient(np.gradient(position, t, axis=0), t, axis=0)
     yaw = np.asarray(log.get("yaw_ref", np.zeros_like(t)), dtype=float)
     euler, _ = attitude_and_thrust(np.array([0.0, 0.0, GRAVITY_MPS2]) - acceleration, yaw)
+    cos_tilt = np.cos(euler[:, 0]) * np.cos(euler[:, 1])
+    if np.any(cos_tilt < np.cos(np.radians(FLAT_TILT_MAX_DEG))):
+        return log
     return {**log, "roll_ref": euler[:, 0], "pitch_ref": euler[:, 1]}
 
 
@@ -134,11 +142,38 @@ def _first_with(logs: Logs, *names: str) -> Log | None:
     return next((log for log in logs.values() if all(n in log for n in names)), None)
 
 
-def _line_width(i: int, count: int) -> float:
-    """Widest for the first log, narrowest for the last, so later lines leave earlier visible."""
+def _line_style(i: int, count: int) -> dict:
+    """Log i of count: widest and see-through first, narrowest and opaque last, so a later line
+    on top of an earlier one leaves it visible on both sides."""
     if count == 1:
-        return 1.6
-    return WIDEST_LINE - (WIDEST_LINE - NARROWEST_LINE) * i / (count - 1)
+        return {"color": "C0", "linewidth": 1.6}
+    width = WIDEST_LINE - (WIDEST_LINE - NARROWEST_LINE) * i / (count - 1)
+    return {"color": f"C{i}", "linewidth": width, "alpha": 1.0 if i == count - 1 else UNDER_ALPHA}
+
+
+def _references(logs: Logs, *columns: str) -> list[tuple[str, Log, dict]]:
+    """(label, log, style) for each different reference among the logs holding columns:
+    "reference" for the first, "reference (name)" dotted for one that differs from those
+    before it."""
+    drawn: list[tuple[str, Log, dict]] = []
+    for name, log in logs.items():
+        if not all(c in log for c in columns):
+            continue
+        if any(_same(log, other, columns) for _, other, _ in drawn):
+            continue
+        if not drawn:
+            drawn.append(("reference", log, REF_STYLE))
+        else:
+            dashes = OTHER_REF_DASHES[(len(drawn) - 1) % len(OTHER_REF_DASHES)]
+            drawn.append((f"reference ({name})", log, {**REF_STYLE, "linestyle": dashes}))
+    return drawn
+
+
+def _same(a: Log, b: Log, columns) -> bool:
+    return all(
+        np.shape(a[c]) == np.shape(b[c]) and np.allclose(a[c], b[c], equal_nan=True)
+        for c in columns
+    )
 
 
 def _plot_row(ax: plt.Axes, logs: Logs, row: tuple) -> None:
@@ -146,17 +181,10 @@ def _plot_row(ax: plt.Axes, logs: Logs, row: tuple) -> None:
     col, ref_col, label, scale = row
     for i, (name, log) in enumerate(logs.items()):
         if col in log:
-            ax.plot(
-                log["t"],
-                scale * np.asarray(log[col]),
-                color=f"C{i}",
-                label=name,
-                linewidth=_line_width(i, len(logs)),
-                zorder=2 + i,
-            )
-    ref_log = _first_with(logs, "t", ref_col) if ref_col else None
-    if ref_log is not None:
-        ax.plot(ref_log["t"], scale * np.asarray(ref_log[ref_col]), label="reference", **REF_STYLE)
+            style = _line_style(i, len(logs))
+            ax.plot(log["t"], scale * np.asarray(log[col]), label=name, zorder=2 + i, **style)
+    for ref_label, ref_log, ref_style in _references(logs, "t", ref_col) if ref_col else []:
+        ax.plot(ref_log["t"], scale * np.asarray(ref_log[ref_col]), label=ref_label, **ref_style)
     ax.set_ylabel(label)
     ax.grid(True, alpha=0.3)
 
@@ -270,7 +298,12 @@ def time_figure(
 
 
 def _path3d_figure(logs: Logs, title: str | None, path: Path) -> Path | None:
-    """3-D trajectory (north, east, altitude up) over the dashed reference path; the start of
+    fig = path3d_figure(logs, title)
+    return None if fig is None else _save(fig, path)
+
+
+def path3d_figure(logs: Logs, title: str | None) -> plt.Figure | None:
+    """3-D trajectory (north, east, altitude up) under the dashed reference path; the start of
     each flight and the reference's final setpoint are marked and named in the legend."""
     if _first_with(logs, "x", "y", "z") is None:
         return None
@@ -279,28 +312,22 @@ def _path3d_figure(logs: Logs, title: str | None, path: Path) -> Path | None:
     for i, (name, log) in enumerate(logs.items()):
         if all(c in log for c in ("x", "y", "z")):
             x, y, alt = np.asarray(log["x"]), np.asarray(log["y"]), -np.asarray(log["z"])
-            width = _line_width(i, len(logs))
-            ax.plot(x, y, alt, color=f"C{i}", label=name, linewidth=width)
-            ax.scatter(
-                x[:1],
-                y[:1],
-                alt[:1],
-                color=f"C{i}",
-                marker="o",
-                label=f"{name}: start" if len(logs) > 1 else "start",
-            )
-    ref = _first_with(logs, "x_ref", "y_ref", "z_ref")
-    if ref is not None:
+            style = _line_style(i, len(logs))
+            ax.plot(x, y, alt, label=name, **style)
+            start_label = "start" if i == 0 else None  # one legend entry for all the starts
+            ax.scatter(x[:1], y[:1], alt[:1], color=style["color"], marker="o", label=start_label)
+    for ref_label, ref, ref_style in _references(logs, "x_ref", "y_ref", "z_ref"):
         ref_alt = -np.asarray(ref["z_ref"])
-        ax.plot(ref["x_ref"], ref["y_ref"], ref_alt, label="reference", **REF_STYLE)
+        ax.plot(ref["x_ref"], ref["y_ref"], ref_alt, label=ref_label, **ref_style)
         # marked so that a constant (single-point) reference stays visible
+        end_label = "final setpoint" if ref_label == "reference" else None
         ax.scatter(
             ref["x_ref"][-1],
             ref["y_ref"][-1],
             ref_alt[-1],
             color="black",
             marker="x",
-            label="final setpoint",
+            label=end_label,
         )
     ax.set_xlabel("x (m, north)")
     ax.set_ylabel("y (m, east)")
@@ -308,7 +335,7 @@ def _path3d_figure(logs: Logs, title: str | None, path: Path) -> Path | None:
     ax.legend(loc="upper left", fontsize="small")
     if title:
         ax.set_title(title)
-    return _save(fig, path)
+    return fig
 
 
 def plot_flight(
