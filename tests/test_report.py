@@ -100,7 +100,8 @@ def test_fly_lines_from_summary_and_partial_summaries(tmp_path):
     assert lines[2] == "step x: rise 0.60 s, settle 1.10 s, overshoot 0.90 %"
     assert flight_lines({"trajectory": "hover"}) == []
     (tmp_path / "summary.json").write_text(json.dumps({"trajectory": "hover"}))
-    assert report_text(tmp_path, {"flight": {}}).splitlines()[0] == f"{tmp_path}: hover"
+    text = report_text(tmp_path, {"flight": {}}).splitlines()
+    assert text[:2] == [f"{tmp_path}: hover", "no position reference in flight: no tracking error"]
 
 
 def test_report_writes_metrics_json(tmp_path):

@@ -51,6 +51,9 @@ def report_text(log_dir: Path, metrics: dict) -> str:
     summary = read_summary(log_dir)
     lines = [f"{log_dir}: {title(summary) or 'no summary.json: metrics of the logs only'}"]
     lines += flight_lines(summary)
+    untracked = [name for name, m in metrics.items() if m.get("rmse_m") is None]
+    if untracked:
+        lines.append(f"no position reference in {', '.join(untracked)}: no tracking error")
     return "\n".join([*lines, "", metrics_table(metrics)])
 
 
