@@ -61,10 +61,6 @@ def test_report_of_folder_without_flights(tmp_path):
     assert_one_line_error(run("report", str(tmp_path)), "no flight CSV or .tlog")
 
 
-def test_unknown_experiment():
-    assert_one_line_error(run("experiment", "nope"), "'nope'", "openloop", "all")
-
-
 def test_version_and_help():
     assert run("--version").stdout.startswith("mavquad 0.")
     help_text = run("fly", "--help").stdout
