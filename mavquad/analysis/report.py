@@ -166,7 +166,7 @@ def plot(log_dir: Path) -> list[Path]:
     """Paper-style figures of the flights in log_dir, written beside them."""
     logs = read_flights(log_dir)
     summary = read_summary(log_dir)
-    end_s = max(float(log["t"][-1]) for log in logs.values() if len(log["t"]))
+    end_s = max((float(log["t"][-1]) for log in logs.values() if len(log["t"])), default=0.0)
     return plot_flight(logs, log_dir, title(summary) or log_dir.name, phases(summary, end_s))
 
 
