@@ -54,6 +54,15 @@ def _plot(args) -> int:
     return 0
 
 
+def _identify(args) -> int:
+    from mavquad.analysis.identify import write_identified
+    from mavquad.core.vehicle import load_vehicle
+
+    write_identified(Path(args.log_dir), load_vehicle(args.vehicle), Path(args.out))
+    print(Path(args.out).read_text(), end="")
+    return 0
+
+
 def _fly(args) -> int:
     from mavquad.offboard.args import run_from_args
 
@@ -79,6 +88,12 @@ def build_parser() -> argparse.ArgumentParser:
     plot = sub.add_parser("plot", help="write paper-style figures of a flight log folder")
     plot.add_argument("log_dir")
     plot.set_defaults(func=_plot)
+
+    ident = sub.add_parser("identify", help="estimate a vehicle file from a `fly --log` folder")
+    ident.add_argument("log_dir")
+    ident.add_argument("--vehicle", default="default", help="base vehicle: name or TOML path")
+    ident.add_argument("--out", required=True, help="vehicle TOML to write")
+    ident.set_defaults(func=_identify)
 
     fly = sub.add_parser("fly", help="fly a MAVLink vehicle offboard (mavquad-sitl, PX4, ...)")
     from mavquad.offboard.args import add_arguments

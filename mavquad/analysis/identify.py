@@ -1,0 +1,346 @@
+"""Identify a vehicle from one `mavquad fly --log` folder: hover thrust and inner-loop response.
+
+A user's vehicle file is never quite right, and the controller models exactly two things of the
+vehicle between its command and the motion: the thrust that holds it up and how fast a command
+turns into body rates.  This estimates both from a short flight and writes the base vehicle file
+with the corrected numbers:
+
+- hover thrust share: the normalized collective thrust (`Mixer.normalize`) that held altitude,
+  averaged over steady hover ticks of flight.csv, gives the effective mass
+  share · 4 f_max / g (the mass that the base's thrust normalization needs);
+- inner loop, per axis, from the setpoints sent and the ATTITUDE received in flight.tlog (both on
+  the vehicle's clock), while airborne:
+  - ``actuator`` output (normalized torque u): ω̇ = b · lag(u delayed), so b gives the effective
+    inertia torque_scale / b and the lag the motor time constant;
+  - ``rates`` / ``attitude`` output (body-rate setpoint ω_sp): ω = lag(ω_sp delayed), the
+    autopilot's closed rate loop, which the controller models as the motor lag
+    (`mavquad.core.linear`; the rates output leads by it).
+
+The lag is first order, fitted by scipy.optimize.least_squares for each dead time of 0..10 ticks;
+the best fit wins.  With rotor speed lagged and thrust ∝ speed² (the model of
+`mavquad.sim.physics`), a rotor that oscillates delivers less than its mean command: with the
+actuator output the delivered share is computed through that model.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from pymavlink import mavutil
+from scipy.optimize import least_squares
+from scipy.signal import lfilter
+
+from mavquad.analysis.flightlog import read_csv
+from mavquad.core.mixer import Mixer
+from mavquad.core.vehicle import GRAVITY_MPS2, Vehicle, vehicle_from_mapping
+
+AXES = ("roll", "pitch", "yaw")
+NEEDED_COLUMNS = ("t", "z", "vz", "roll", "pitch", "p", "q", "r", "thrust_n", "m1", "m2")
+NEEDED_COLUMNS += ("m3", "m4", "force_z_hat", "safe")
+HOVER_MIN_TICKS = 100  # 1 s at 100 Hz: fewer steady ticks are no hover to average
+HOVER_VZ_MPS = 0.05  # steady: vertical speed below this,
+HOVER_TILT_RAD = math.radians(3.0)  # level within this,
+AIRBORNE_M = 0.2  # and this far above the start height
+MAX_DEAD_TICKS = 10
+EXCITED_RATE_RADPS = 0.05  # an axis whose rates stay below this RMS is not identified
+MIN_FIT = 0.5  # nor one whose fit explains less than this share of the variance
+LAG_BOUNDS_S = (1e-3, 2.0)
+
+
+class IdentifyError(ValueError):
+    """A log folder that cannot be identified from (missing files, columns, or hover)."""
+
+
+@dataclass(frozen=True)
+class AxisFit:
+    """One axis's inner-loop response: first-order lag, dead time, gain (actuator output)."""
+
+    axis: str
+    lag_s: float
+    dead_time_s: float
+    gain: float  # rad/s² per normalized torque (actuator); 1 for a rate loop
+    fit: float  # share of the measured variance explained (1 = perfect)
+    rate_rms_radps: float
+
+
+@dataclass(frozen=True)
+class Identification:
+    hover_share: float
+    hover_ticks: int
+    force_z_hat_n: float  # mean estimated external force over the hover ticks (N, NED down)
+    output: str
+    axes: dict[str, AxisFit]  # only the identified axes
+
+
+def _flight_table(log_dir: Path) -> dict[str, np.ndarray]:
+    path = log_dir / "flight.csv"
+    if not path.is_file():
+        raise IdentifyError(f"{log_dir}: no flight.csv (a folder written by `mavquad fly --log`)")
+    log = read_csv(path)
+    missing = [c for c in NEEDED_COLUMNS if c not in log]
+    if missing:
+        raise IdentifyError(f"{path}: missing column(s): {', '.join(missing)}")
+    return log
+
+
+def _tlog_series(path: Path) -> tuple[str, dict[str, np.ndarray]]:
+    """(output kind, series) from a tlog: setpoint commands u_*, rates w_*, heights z, times."""
+    if not path.is_file():
+        raise IdentifyError(f"{path.parent}: no flight.tlog")
+    log = mavutil.mavlink_connection(str(path))
+    types = ["SET_ACTUATOR_CONTROL_TARGET", "SET_ATTITUDE_TARGET", "ATTITUDE"]
+    types.append("LOCAL_POSITION_NED")
+    rows = {name: [] for name in types}
+    while (msg := log.recv_match(type=types)) is not None:
+        kind = msg.get_type()
+        if kind == "SET_ACTUATOR_CONTROL_TARGET":
+            rows[kind].append((msg.time_usec * 1e-6, *msg.controls[:3]))
+        elif kind == "SET_ATTITUDE_TARGET":
+            if msg.type_mask & 7 == 0:  # rates used (attitude output sends none: skip)
+                rate = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
+                rows[kind].append((msg.time_boot_ms * 1e-3, *rate))
+        elif kind == "ATTITUDE":
+            rows[kind].append(
+                (msg.time_boot_ms * 1e-3, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+            )
+        else:
+            rows[kind].append((msg.time_boot_ms * 1e-3, msg.z))
+    log.close()
+    if rows["SET_ACTUATOR_CONTROL_TARGET"]:
+        output, commands = "actuator", rows["SET_ACTUATOR_CONTROL_TARGET"]
+    elif rows["SET_ATTITUDE_TARGET"]:
+        output, commands = "rates", rows["SET_ATTITUDE_TARGET"]
+    else:
+        raise IdentifyError(f"{path}: no SET_ACTUATOR_CONTROL_TARGET or rate SET_ATTITUDE_TARGET")
+    if len(rows["ATTITUDE"]) < 2 or len(rows["LOCAL_POSITION_NED"]) < 2:
+        raise IdentifyError(f"{path}: no ATTITUDE or LOCAL_POSITION_NED from the vehicle")
+    series = {
+        "u": np.array(commands),
+        "w": np.array(rows["ATTITUDE"]),
+        "z": np.array(rows["LOCAL_POSITION_NED"]),
+    }
+    return output, series
+
+
+def _airborne(height_m: np.ndarray) -> slice:
+    """The ticks from the first to the last more than AIRBORNE_M above the start height."""
+    airborne = np.flatnonzero(height_m > AIRBORNE_M)
+    if len(airborne) < HOVER_MIN_TICKS:
+        raise IdentifyError("less than 1 s airborne: nothing to identify from")
+    return slice(airborne[0], airborne[-1] + 1)
+
+
+def _rate_grid(series: dict[str, np.ndarray]) -> tuple[float, np.ndarray, np.ndarray]:
+    """(dt, rate setpoints held, rates interpolated) on the setpoint clock while airborne."""
+    u, w, z = series["u"], series["w"], series["z"]
+    u = u[np.argsort(u[:, 0], kind="stable")]
+    dt = float(np.median(np.diff(u[:, 0])))
+    if not dt > 0:
+        raise IdentifyError("setpoints in flight.tlog carry no usable time stamps")
+    grid = np.arange(max(u[0, 0], w[0, 0]), min(u[-1, 0], w[-1, 0]), dt)
+    held = u[np.clip(np.searchsorted(u[:, 0], grid, side="right") - 1, 0, len(u) - 1), 1:]
+    rates = np.column_stack([np.interp(grid, w[:, 0], w[:, i]) for i in (1, 2, 3)])
+    up = _airborne(z[0, 1] - np.interp(grid, z[:, 0], z[:, 1]))
+    return dt, held[up], rates[up]
+
+
+def _first_order(u: np.ndarray, lag_s: float, dt: float) -> np.ndarray:
+    """u through a zero-order-hold first-order lag of time constant lag_s, from rest at u[0]."""
+    a = math.exp(-dt / lag_s)
+    return lfilter([1.0 - a], [1.0, -a], u, axis=0, zi=a * u[:1])[0]
+
+
+def _delayed(u: np.ndarray, ticks: int) -> np.ndarray:
+    return np.concatenate([np.repeat(u[:1], ticks, axis=0), u[: len(u) - ticks]])
+
+
+def _delivered_torque(rotors: np.ndarray, lag_s: float, dt: float, mixer: Mixer) -> np.ndarray:
+    """Normalized torques the rotors deliver: commands (shares of f_max) through a speed lag,
+    thrust ∝ speed², as `mavquad.sim.physics` models them."""
+    thrusts = _first_order(np.sqrt(rotors), lag_s, dt) ** 2 * mixer.thrust_max_n
+    return (thrusts @ mixer.matrix[1:].T) / mixer.torque_scale_nm  # Mixer.normalize's torques
+
+
+def _fit_axis(axis: str, drive, w: np.ndarray, dt: float, integrating: bool) -> AxisFit | None:
+    """Best first-order fit over the dead times; None if the axis was not excited or fits badly.
+
+    drive(lag_s, dead_ticks) is the lagged command; integrating: it drives ω̇ with a gain.
+    """
+    rms = float(np.sqrt(np.mean((w - w.mean()) ** 2)))
+    if rms < EXCITED_RATE_RADPS:
+        return None
+    target = np.diff(w) / dt if integrating else w[1:]
+    best = None
+    for dead in range(MAX_DEAD_TICKS + 1):
+
+        def residual(p, dead=dead):
+            lagged = drive(p[0], dead)
+            if integrating:  # ω[k+1] - ω[k] over dt: the mean lagged torque over the step
+                return p[1] * 0.5 * (lagged[:-1] + lagged[1:]) - target
+            return lagged[:-1] - target
+
+        start, lower, upper = [0.05], [LAG_BOUNDS_S[0]], [LAG_BOUNDS_S[1]]
+        if integrating:  # the gain to start from: least squares at the starting lag
+            lagged = 0.5 * (drive(start[0], dead)[:-1] + drive(start[0], dead)[1:])
+            start.append(float(lagged @ target / max(lagged @ lagged, 1e-12)))
+            lower.append(-np.inf)
+            upper.append(np.inf)
+        result = least_squares(residual, start, bounds=(lower, upper))
+        cost = float(np.mean(result.fun**2))
+        if best is None or cost < best[0]:
+            best = (cost, dead, result.x)
+    cost, dead, params = best
+    fit = 1.0 - cost / max(float(np.var(target)), 1e-12)
+    if fit < MIN_FIT:
+        return None
+    gain = float(params[1]) if integrating else 1.0
+    return AxisFit(axis, float(params[0]), dead * dt, gain, fit, rms)
+
+
+def _delivered_share(log: dict[str, np.ndarray], lag_s: float | None) -> np.ndarray:
+    """Collective thrust share each tick: rotor commands through a speed lag, thrust ∝ speed²."""
+    rotors = _rotors(log)
+    if lag_s is None:
+        return rotors.mean(axis=1)
+    return (_first_order(np.sqrt(rotors), lag_s, _tick_s(log)) ** 2).mean(axis=1)
+
+
+def _rotors(log: dict[str, np.ndarray]) -> np.ndarray:
+    return np.column_stack([np.clip(log[f"m{i}"], 0.0, 1.0) for i in (1, 2, 3, 4)])
+
+
+def _tick_s(log: dict[str, np.ndarray]) -> float:
+    return float(np.median(np.diff(log["t"])))
+
+
+def _hover(log: dict[str, np.ndarray], share: np.ndarray, source: Path) -> tuple[float, int, float]:
+    """Mean thrust share, tick count and mean force_z_hat over the steady hover ticks."""
+    tilt = np.arccos(np.clip(np.cos(log["roll"]) * np.cos(log["pitch"]), -1.0, 1.0))
+    steady = (
+        (log["z"][0] - log["z"] > AIRBORNE_M)
+        & (np.abs(log["vz"]) < HOVER_VZ_MPS)
+        & (tilt < HOVER_TILT_RAD)
+        & (log["safe"] == 0)
+    )
+    ticks = int(steady.sum())
+    if ticks < HOVER_MIN_TICKS:
+        raise IdentifyError(
+            f"{source}: no usable hover: {ticks} steady ticks (need {HOVER_MIN_TICKS}: "
+            f"{AIRBORNE_M} m up, |vz| < {HOVER_VZ_MPS} m/s, tilt < 3 deg)"
+        )
+    return float(share[steady].mean()), ticks, float(log["force_z_hat"][steady].mean())
+
+
+def identify(log_dir: str | Path, base: Vehicle) -> Identification:
+    """Hover share and inner-loop fits of one flight folder; IdentifyError if it has neither."""
+    log_dir = Path(log_dir)
+    log = _flight_table(log_dir)
+    output, series = _tlog_series(log_dir / "flight.tlog")
+    axes = {}
+    if output == "actuator":  # the rotor commands of flight.csv drive the rates it logs
+        dt, mixer = _tick_s(log), Mixer.for_vehicle(base)
+        up = _airborne(log["z"][0] - log["z"])
+        rotors = _rotors(log)[up]
+        rates = np.column_stack([log[c][up] for c in ("p", "q", "r")])
+
+        def drive(lag_s, dead, i):
+            return _delivered_torque(_delayed(rotors, dead), lag_s, dt, mixer)[:, i]
+    else:
+        dt, commands, rates = _rate_grid(series)
+
+        def drive(lag_s, dead, i):
+            return _first_order(_delayed(commands[:, i], dead), lag_s, dt)
+
+    for i, axis in enumerate(AXES):
+        fitted = _fit_axis(
+            axis, lambda lag, dead, i=i: drive(lag, dead, i), rates[:, i], dt, output == "actuator"
+        )
+        if fitted is not None:
+            axes[axis] = fitted
+    motor_lag = _motor_lag(axes) if output == "actuator" else None
+    share, ticks, force = _hover(log, _delivered_share(log, motor_lag), log_dir / "flight.csv")
+    return Identification(share, ticks, force, output, axes)
+
+
+def _motor_lag(axes: dict[str, AxisFit]) -> float | None:
+    """The lag of the best-fitting axis (all share the motors), None if none was identified."""
+    if not axes:
+        return None
+    return max(axes.values(), key=lambda a: a.fit).lag_s
+
+
+def identified_vehicle(base: Vehicle, found: Identification, name: str) -> Vehicle:
+    """base with the effective mass, the inner-loop lag and (actuator) the effective inertia."""
+    mixer = Mixer.for_vehicle(base)
+    mass = found.hover_share * 4.0 * base.motor_thrust_max_n / GRAVITY_MPS2
+    inertia = list(base.inertia_kg_m2)
+    if found.output == "actuator":
+        for i, axis in enumerate(AXES):
+            if axis in found.axes:
+                inertia[i] = float(mixer.torque_scale_nm[i] / found.axes[axis].gain)
+    lag = _motor_lag(found.axes) or base.motor_time_constant_s
+    return replace(
+        base, name=name, mass_kg=mass, inertia_kg_m2=tuple(inertia), motor_time_constant_s=lag
+    )
+
+
+def vehicle_toml(vehicle: Vehicle, comments: list[str]) -> str:
+    """A vehicle file (the format of mavquad/core/vehicles) with comment lines on top."""
+    lines = [f"# {line}" if line else "#" for line in comments]
+    for key in Vehicle.__dataclass_fields__:
+        value = getattr(vehicle, key)
+        if isinstance(value, str):
+            text = f'"{value}"'
+        elif isinstance(value, tuple):
+            text = "[" + ", ".join(f"{v:.6g}" for v in value) + "]"
+        else:
+            text = f"{value:.6g}"
+        lines.append(f"{key} = {text}")
+    text = "\n".join(lines) + "\n"
+    vehicle_from_mapping(tomllib.loads(text), "identified vehicle")  # it must load back
+    return text
+
+
+def describe(base: Vehicle, found: Identification, log_dir: Path) -> list[str]:
+    """What was identified from which log, as comment lines for the vehicle file."""
+    lines = [
+        f"identified by `mavquad identify` from {log_dir} ({found.output} output),",
+        f"base vehicle {base.name!r}; the other numbers are the base's.",
+        f"hover thrust share {found.hover_share:.4f} over {found.hover_ticks} steady ticks "
+        f"(base: {base.weight_n / (4 * base.motor_thrust_max_n):.4f}; "
+        f"mean force_z_hat {found.force_z_hat_n:+.3f} N)",
+        f"  -> mass_kg = share * 4 * f_max {base.motor_thrust_max_n:.4g} N / g "
+        f"(base {base.mass_kg:g} kg)",
+    ]
+    for axis in AXES:
+        fitted = found.axes.get(axis)
+        if fitted is None:
+            lines.append(f"{axis}: not excited or no good fit: the base's numbers kept")
+            continue
+        gain = (
+            f", gain {fitted.gain:.4g} rad/s^2 per unit torque"
+            if found.output == "actuator"
+            else ""
+        )
+        lines.append(
+            f"{axis}: lag {fitted.lag_s * 1e3:.1f} ms, dead time {fitted.dead_time_s * 1e3:.0f} ms"
+            f"{gain}, fit {fitted.fit:.3f}, rate RMS {fitted.rate_rms_radps:.3f} rad/s"
+        )
+    what = "motor lag" if found.output == "actuator" else "closed rate loop lag"
+    lines.append(f"motor_time_constant_s = the {what} of the best-fitting axis")
+    if found.output == "actuator":
+        lines.append("inertia_kg_m2 = torque_scale / gain on the identified axes (effective)")
+    return lines
+
+
+def write_identified(log_dir: str | Path, base: Vehicle, out: str | Path) -> Identification:
+    """Identify from log_dir and write base with the identified numbers to out (TOML)."""
+    log_dir, out = Path(log_dir), Path(out)
+    found = identify(log_dir, base)
+    vehicle = identified_vehicle(base, found, out.stem)
+    out.write_text(vehicle_toml(vehicle, describe(base, found, log_dir)))
+    return found

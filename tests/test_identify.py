@@ -1,0 +1,157 @@
+"""`mavquad identify`: a crazyflie flown as the default vehicle is identified from its hover,
+and the identified file flies the step without the overshoot; the sourced vehicle files.
+
+The flights are real: `mavquad-sitl --vehicle crazyflie --lockstep` and `mavquad fly --lockstep`
+as subprocesses on loopback (lockstep, so the numbers repeat run to run).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mavquad.analysis.flightlog import read_csv, write_csv
+from mavquad.core.mixer import Mixer
+from mavquad.core.vehicle import GRAVITY_MPS2, load_vehicle
+from mavquad.loopback import free_udp_port, stop
+
+PYTHON = sys.executable
+CRAZYFLIE = load_vehicle("crazyflie")
+CRAZYFLIE_HOVER_SHARE = CRAZYFLIE.weight_n / (4 * CRAZYFLIE.motor_thrust_max_n)  # 0.5117
+
+
+def _fly(tmp_path, name: str, vehicle: str, trajectory: str, must_finish: bool = True):
+    """Fly the crazyflie SITL with vehicle file `vehicle`; the log folder and its summary
+    (None if the flight did not finish and need not)."""
+    port = free_udp_port()
+    sitl = subprocess.Popen(
+        [PYTHON, "-m", "sitl.cli", "--vehicle", "crazyflie", "--lockstep"]
+        + ["--offboard", f"udpout:127.0.0.1:{port}", "--offboard-source-port", "0"]
+        + ["--gcs", "none"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    log_dir = tmp_path / name
+    try:
+        done = subprocess.run(
+            [PYTHON, "-m", "mavquad.cli", "fly", "--connect", f"udpin:127.0.0.1:{port}"]
+            + ["--vehicle", vehicle, "--trajectory", trajectory, "--lockstep"]
+            + ["--log", str(log_dir)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=False,
+        )
+    finally:
+        assert stop(sitl) == 0
+    if done.returncode != 0 and not must_finish:
+        return log_dir, None
+    assert done.returncode == 0, done.stderr[-2000:]
+    return log_dir, json.loads((log_dir / "summary.json").read_text())
+
+
+def _identify(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [PYTHON, "-m", "mavquad.cli", "identify", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+
+
+@pytest.fixture(scope="module")
+def hover(tmp_path_factory):
+    """The crazyflie's hover flown with the default file (a yaw limit cycle at ~6 Hz, as the
+    default underrates its yaw authority 24x), and the file identified from it."""
+    tmp_path = tmp_path_factory.mktemp("identify")
+    log_dir, _ = _fly(tmp_path, "hover", "default", "hover")
+    out = tmp_path / "identified.toml"
+    done = _identify(str(log_dir), "--vehicle", "default", "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    return log_dir, out
+
+
+@pytest.mark.slow  # three lockstep flights: ~40 s
+def test_identified_file_flies_the_step_without_the_overshoot(tmp_path, hover):
+    """Measured, identified: 2.50 % (x) in each of 4 runs.  The default file's step depends on
+    solve timing: worst overshoot 24.5 % and 15.2 %, or it flipped (guard, 78 deg tilt) or lost
+    control (the SITL left EXTERNAL) in 2 of 4 runs; a flight that does not finish passes."""
+    _, identified = hover
+    _, default_summary = _fly(tmp_path, "default-step", "default", "step", must_finish=False)
+    _, identified_summary = _fly(tmp_path, "identified-step", str(identified), "step")
+
+    def worst(summary):
+        return max(step["overshoot_pct"] for step in summary["step"].values())
+
+    assert default_summary is None or worst(default_summary) >= 5.0
+    assert worst(identified_summary) <= 7.5
+
+
+@pytest.mark.slow  # shares the hover flight above
+def test_hover_share_mass_and_yaw_come_out_of_the_hover(hover):
+    """Measured in 4 runs: share 0.5117, 0.5125, 0.5118, 0.5115 (true 0.5117; the yaw limit
+    cycle's phase depends on solve timing), yaw lag 70.6 ms (RotorPy's 72) and yaw authority
+    327.6 rad/s² per unit torque (true 333) each time; the bounds are ~3x the errors."""
+    _, identified_path = hover
+    identified, base = load_vehicle(identified_path), load_vehicle("default")
+    share = identified.weight_n / (4 * identified.motor_thrust_max_n)
+    assert share == pytest.approx(CRAZYFLIE_HOVER_SHARE, rel=5e-3)
+    # the mass that the default's thrust normalization needs for the crazyflie's share
+    mass_kg = CRAZYFLIE_HOVER_SHARE * 4 * base.motor_thrust_max_n / GRAVITY_MPS2  # 1.4133
+    assert identified.mass_kg == pytest.approx(mass_kg, rel=5e-3)
+    assert identified.motor_time_constant_s == pytest.approx(
+        CRAZYFLIE.motor_time_constant_s, rel=0.06
+    )
+    # yaw authority: torque_scale / J of the model must be the crazyflie's
+    true_yaw = Mixer.for_vehicle(CRAZYFLIE).torque_scale_nm[2] / CRAZYFLIE.inertia_kg_m2[2]
+    model_yaw = Mixer.for_vehicle(identified).torque_scale_nm[2] / identified.inertia_kg_m2[2]
+    assert model_yaw == pytest.approx(true_yaw, rel=0.05)
+    # the hover never tilts: roll and pitch are not identified, the base's inertia stays
+    assert identified.inertia_kg_m2[:2] == base.inertia_kg_m2[:2]
+    text = identified_path.read_text()
+    assert "roll: not excited" in text and "hover thrust share 0.511" in text
+
+
+@pytest.mark.slow  # shares the hover flight above
+def test_a_folder_without_a_hover_is_a_one_line_error(tmp_path, hover):
+    """The take-off alone (first 2 s): airborne, but never steady."""
+    log_dir, _ = hover
+    shutil.copy(log_dir / "flight.tlog", tmp_path / "flight.tlog")
+    log = read_csv(log_dir / "flight.csv")
+    write_csv(tmp_path / "flight.csv", {k: v[log["t"] < 2.0] for k, v in log.items()})
+    done = _identify(str(tmp_path), "--out", str(tmp_path / "x.toml"))
+    assert done.returncode == 2
+    assert done.stderr.startswith("mavquad: error: ") and "no usable hover" in done.stderr
+    assert done.stderr.count("\n") == 1
+    assert not (tmp_path / "x.toml").exists()
+
+
+def test_missing_folder_and_columns_are_one_line_errors(tmp_path):
+    done = _identify(str(tmp_path / "nothing"), "--out", str(tmp_path / "x.toml"))
+    assert done.returncode == 2 and done.stderr.count("\n") == 1
+    assert "no flight.csv" in done.stderr
+    write_csv(tmp_path / "flight.csv", {"t": np.arange(3.0), "z": np.zeros(3)})
+    done = _identify(str(tmp_path), "--out", str(tmp_path / "x.toml"))
+    assert done.returncode == 2 and done.stderr.count("\n") == 1
+    assert "missing column(s): vz, roll" in done.stderr
+
+
+@pytest.mark.parametrize(
+    ("name", "hover_share", "roll_authority"),
+    # ArduPilot: measured hover 0.369; roll: 2 motors x f_max x 0.35 m / Jxx (SIM_Frame.cpp)
+    # PX4 SIH: m g / (4 SIH_T_MAX); roll: 2 L_ROLL T_MAX / IXX (sih.cpp)
+    [("ardupilot_plus", 0.369, 0.5 * 19.93 * 0.7 / 0.02297), ("px4_sih", 0.4903, 2.0 / 0.025)],
+)
+def test_sitl_vehicle_files_carry_their_sources_numbers(name, hover_share, roll_authority):
+    vehicle = load_vehicle(name)
+    assert vehicle.weight_n / (4 * vehicle.motor_thrust_max_n) == pytest.approx(hover_share, 1e-3)
+    mixer = Mixer.for_vehicle(vehicle)
+    assert mixer.torque_scale_nm[0] / vehicle.inertia_kg_m2[0] == pytest.approx(
+        roll_authority, 1e-3
+    )
