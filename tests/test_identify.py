@@ -25,12 +25,12 @@ CRAZYFLIE = load_vehicle("crazyflie")
 CRAZYFLIE_HOVER_SHARE = CRAZYFLIE.weight_n / (4 * CRAZYFLIE.motor_thrust_max_n)  # 0.5117
 
 
-def _fly(tmp_path, name: str, vehicle: str, trajectory: str, must_finish: bool = True):
+def _fly(tmp_path, name: str, vehicle: str, trajectory: str, must_finish=True, profile="generic"):
     """Fly the crazyflie SITL with vehicle file `vehicle`; the log folder and its summary
     (None if the flight did not finish and need not)."""
     port = free_udp_port()
     sitl = subprocess.Popen(
-        [PYTHON, "-m", "sitl.cli", "--vehicle", "crazyflie", "--lockstep"]
+        [PYTHON, "-m", "sitl.cli", "--vehicle", "crazyflie", "--lockstep", "--profile", profile]
         + ["--offboard", f"udpout:127.0.0.1:{port}", "--offboard-source-port", "0"]
         + ["--gcs", "none"],
         stdout=subprocess.DEVNULL,
@@ -130,6 +130,21 @@ def test_a_folder_without_a_hover_is_a_one_line_error(tmp_path, hover):
     assert done.stderr.startswith("mavquad: error: ") and "no usable hover" in done.stderr
     assert done.stderr.count("\n") == 1
     assert not (tmp_path / "x.toml").exists()
+
+
+def test_rates_output_identifies_the_hover_and_keeps_the_motor_lag(tmp_path):
+    """px4 profile (rates and thrust through the SITL's own loops; ~5 s in lockstep): measured
+    share 0.5112 (true 0.5117).  A hover excites no rates: the base's lag and inertia stay."""
+    log_dir, _ = _fly(tmp_path, "hover", "default", "hover", profile="px4")
+    out = tmp_path / "identified.toml"
+    done = _identify(str(log_dir), "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    identified, base = load_vehicle(out), load_vehicle("default")
+    share = identified.weight_n / (4 * identified.motor_thrust_max_n)
+    assert share == pytest.approx(CRAZYFLIE_HOVER_SHARE, rel=3e-3)
+    assert identified.motor_time_constant_s == base.motor_time_constant_s
+    assert identified.inertia_kg_m2 == base.inertia_kg_m2
+    assert "(rates output)" in out.read_text()
 
 
 def test_missing_folder_and_columns_are_one_line_errors(tmp_path):

@@ -8,18 +8,21 @@ with the corrected numbers:
 - hover thrust share: the normalized collective thrust (`Mixer.normalize`) that held altitude,
   averaged over steady hover ticks of flight.csv, gives the effective mass
   share · 4 f_max / g (the mass that the base's thrust normalization needs);
-- inner loop, per axis, from the setpoints sent and the ATTITUDE received in flight.tlog (both on
-  the vehicle's clock), while airborne:
-  - ``actuator`` output (normalized torque u): ω̇ = b · lag(u delayed), so b gives the effective
-    inertia torque_scale / b and the lag the motor time constant;
-  - ``rates`` / ``attitude`` output (body-rate setpoint ω_sp): ω = lag(ω_sp delayed), the
-    autopilot's closed rate loop, which the controller models as the motor lag
-    (`mavquad.core.linear`; the rates output leads by it).
+- inner loop, per axis, while airborne:
+  - ``actuator`` output: the rotor commands of flight.csv through a rotor speed lag (thrust ∝
+    speed², as `mavquad.sim.physics` models rotors) drive ω̇ with a gain b per normalized torque:
+    the lag is the motor time constant, torque_scale / b the effective inertia;
+  - ``rates`` output: the body-rate setpoints sent and the ATTITUDE rates received (flight.tlog,
+    both on the vehicle's clock): ω = lag(ω_sp delayed), the autopilot's closed rate loop.  It is
+    reported, not written: on mavquad-sitl's px4 profile that lag (25-28 ms) flew the step worse
+    than the plant's motor lag (70 ms), which is what the rates output's lead needs
+    (`mavquad.offboard.outputs`), and the offboard side cannot see it through the rate loop.
 
 The lag is first order, fitted by scipy.optimize.least_squares for each dead time of 0..10 ticks;
 the best fit wins.  With rotor speed lagged and thrust ∝ speed² (the model of
 `mavquad.sim.physics`), a rotor that oscillates delivers less than its mean command: with the
-actuator output the delivered share is computed through that model.
+actuator output the delivered share is computed through that model.  The attitude output
+sends no rates: only the hover share is identified from it.
 """
 
 from __future__ import annotations
@@ -95,14 +98,17 @@ def _tlog_series(path: Path) -> tuple[str, dict[str, np.ndarray]]:
     types = ["SET_ACTUATOR_CONTROL_TARGET", "SET_ATTITUDE_TARGET", "ATTITUDE"]
     types.append("LOCAL_POSITION_NED")
     rows = {name: [] for name in types}
+    attitude_setpoints = 0
     while (msg := log.recv_match(type=types)) is not None:
         kind = msg.get_type()
         if kind == "SET_ACTUATOR_CONTROL_TARGET":
             rows[kind].append((msg.time_usec * 1e-6, *msg.controls[:3]))
         elif kind == "SET_ATTITUDE_TARGET":
-            if msg.type_mask & 7 == 0:  # rates used (attitude output sends none: skip)
+            if msg.type_mask & 7 == 0:  # rates used (the attitude and safe setpoints: none)
                 rate = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
                 rows[kind].append((msg.time_boot_ms * 1e-3, *rate))
+            else:
+                attitude_setpoints += 1
         elif kind == "ATTITUDE":
             rows[kind].append(
                 (msg.time_boot_ms * 1e-3, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
@@ -114,8 +120,12 @@ def _tlog_series(path: Path) -> tuple[str, dict[str, np.ndarray]]:
         output, commands = "actuator", rows["SET_ACTUATOR_CONTROL_TARGET"]
     elif rows["SET_ATTITUDE_TARGET"]:
         output, commands = "rates", rows["SET_ATTITUDE_TARGET"]
+    elif attitude_setpoints:
+        return "attitude", {}
     else:
-        raise IdentifyError(f"{path}: no SET_ACTUATOR_CONTROL_TARGET or rate SET_ATTITUDE_TARGET")
+        raise IdentifyError(
+            f"{path}: no setpoints (SET_ACTUATOR_CONTROL_TARGET, SET_ATTITUDE_TARGET)"
+        )
     if len(rows["ATTITUDE"]) < 2 or len(rows["LOCAL_POSITION_NED"]) < 2:
         raise IdentifyError(f"{path}: no ATTITUDE or LOCAL_POSITION_NED from the vehicle")
     series = {
@@ -249,13 +259,13 @@ def identify(log_dir: str | Path, base: Vehicle) -> Identification:
 
         def drive(lag_s, dead, i):
             return _delivered_torque(_delayed(rotors, dead), lag_s, dt, mixer)[:, i]
-    else:
+    elif output == "rates":
         dt, commands, rates = _rate_grid(series)
 
         def drive(lag_s, dead, i):
             return _first_order(_delayed(commands[:, i], dead), lag_s, dt)
 
-    for i, axis in enumerate(AXES):
+    for i, axis in enumerate(AXES if output != "attitude" else ()):
         fitted = _fit_axis(
             axis, lambda lag, dead, i=i: drive(lag, dead, i), rates[:, i], dt, output == "actuator"
         )
@@ -274,15 +284,16 @@ def _motor_lag(axes: dict[str, AxisFit]) -> float | None:
 
 
 def identified_vehicle(base: Vehicle, found: Identification, name: str) -> Vehicle:
-    """base with the effective mass, the inner-loop lag and (actuator) the effective inertia."""
+    """base with the effective mass and, from the actuator output, the motor lag and the
+    effective inertia of the identified axes."""
     mixer = Mixer.for_vehicle(base)
     mass = found.hover_share * 4.0 * base.motor_thrust_max_n / GRAVITY_MPS2
-    inertia = list(base.inertia_kg_m2)
+    inertia, lag = list(base.inertia_kg_m2), base.motor_time_constant_s
     if found.output == "actuator":
         for i, axis in enumerate(AXES):
             if axis in found.axes:
                 inertia[i] = float(mixer.torque_scale_nm[i] / found.axes[axis].gain)
-    lag = _motor_lag(found.axes) or base.motor_time_constant_s
+        lag = _motor_lag(found.axes) or lag
     return replace(
         base, name=name, mass_kg=mass, inertia_kg_m2=tuple(inertia), motor_time_constant_s=lag
     )
@@ -330,10 +341,12 @@ def describe(base: Vehicle, found: Identification, log_dir: Path) -> list[str]:
             f"{axis}: lag {fitted.lag_s * 1e3:.1f} ms, dead time {fitted.dead_time_s * 1e3:.0f} ms"
             f"{gain}, fit {fitted.fit:.3f}, rate RMS {fitted.rate_rms_radps:.3f} rad/s"
         )
-    what = "motor lag" if found.output == "actuator" else "closed rate loop lag"
-    lines.append(f"motor_time_constant_s = the {what} of the best-fitting axis")
     if found.output == "actuator":
+        lines.append("motor_time_constant_s = the motor lag of the best-fitting axis")
         lines.append("inertia_kg_m2 = torque_scale / gain on the identified axes (effective)")
+    else:
+        lines.append("the closed rate loop's lag is reported only: motor_time_constant_s is the")
+        lines.append("base's (the rates output needs the motor lag behind the autopilot's loop)")
     return lines
 
 
