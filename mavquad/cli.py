@@ -93,7 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     exp = sub.add_parser("experiment", help="reproduce the paper's experiments in process")
-    exp.add_argument("name", help="openloop, step, line, spiral, noise, wind, mismatch or all")
+    exp.add_argument("name", help="openloop, step, line, helix, noise, wind, mismatch or all")
     exp.add_argument("--controller", choices=("mpc", "lqr", "both"), default="both")
     exp.add_argument("--out", default="out", help="output folder (default: out)")
     exp.add_argument("--seed", type=int, default=0)

@@ -40,7 +40,7 @@ def test_raw_step_mpc_keeps_the_limits_the_lqr_breaks():
 
 
 def test_helix_tracks_within_a_centimetre():
-    _, m = _run("spiral", "mpc")
+    _, m = _run("helix", "mpc")
     assert m["rmse_m"] <= 0.01
 
 

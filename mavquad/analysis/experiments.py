@@ -21,7 +21,7 @@ from mavquad.analysis.plots import plot_flight, plot_openloop
 from mavquad.control.config import ControllerConfig
 from mavquad.core.frames import paper_to_ned
 from mavquad.core.linear import continuous_model
-from mavquad.core.vehicle import Vehicle, load_vehicle
+from mavquad.core.vehicle import Vehicle
 from mavquad.estimation.kalman import MEASURED_POSE, NoiseLevels
 from mavquad.planning.paper import STEP_TARGET_PAPER, step_trajectory
 from mavquad.planning.trajectories import HELIX_PERIOD_S, Helix, Hover, SmoothMove, TrajectorySample
@@ -30,7 +30,7 @@ from mavquad.sim.runner import fly
 from mavquad.sim.sensors import SensorNoise
 from mavquad.sim.wind import CompositeWind, ConstantWind, DrydenTurbulence
 
-NAMES = ("openloop", "step", "line", "spiral", "noise", "wind", "mismatch")
+NAMES = ("openloop", "step", "line", "helix", "noise", "wind", "mismatch")
 WIND_50_KMH_MPS = 50 / 3.6
 WIND_RISE_S = 3.0
 LIGHT_W20_MPS = 15 * 0.514444  # MIL-F-8785C light turbulence: 15 knots at 20 ft
@@ -110,7 +110,7 @@ def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConf
     if name == "line":
         line = SmoothMove(paper_to_ned((0, 1, 3)), paper_to_ned((2, 2, 5)), 4.0, t_start_s=1.0)
         return _both(base, trajectory=line, duration_s=8.0)
-    if name == "spiral":
+    if name == "helix":
         return _both(
             base,
             trajectory=helix,
@@ -270,10 +270,3 @@ def run_experiment(
         plot_flight(logs, folder, title=f"{name} ({vehicle.name})")
     (folder / "metrics.json").write_text(json.dumps(result, indent=2))
     return result
-
-
-def run_all(
-    out_dir: Path, vehicle_name: str = "default", seed: int = 0, controllers=("mpc", "lqr")
-) -> dict:
-    vehicle = load_vehicle(vehicle_name)
-    return {n: run_experiment(n, out_dir, vehicle, seed, controllers) for n in NAMES}

@@ -58,7 +58,7 @@ def table_iii(results: dict) -> str:
         (
             "Trajectory tracking",
             "helix r = 1 m, T = 8 s: RMSE after 1st period, mm",
-            "spiral",
+            "helix",
             ("rmse_m",),
             1e3,
             2,
@@ -129,7 +129,7 @@ def table_iii(results: dict) -> str:
         lines.append(f"| Robustness | {what} | {cells[0]} | {cells[1]} |")
     cells = []
     for c in ("mpc", "lqr"):
-        solve = _get(results, "spiral", c, "solve_ms") or {}
+        solve = _get(results, "helix", c, "solve_ms") or {}
         cells.append(f"{_fmt(solve.get('p50'), 1, 3)} / {_fmt(solve.get('p99'), 1, 3)}")
     lines.append(
         f"| Computational complexity | helix: compute per tick p50 / p99, ms | "

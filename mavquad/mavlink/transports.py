@@ -57,8 +57,8 @@ def parse_url(url: str) -> Endpoint:
     scheme, sep, rest = url.partition(":")
     if not sep or scheme not in _SCHEMES:
         raise LinkError(
-            f"bad connection string {url!r}: expected udpin:, udpout:, tcp: or tcpin:HOST:PORT, "
-            "or a serial device /dev/ttyX[,BAUD]"
+            f"bad connection string {url!r}: expected udpin:, udp: (as udpin:), udpout:, tcp: "
+            "or tcpin:HOST:PORT, or a serial device /dev/ttyX[,BAUD]"
         )
     host, _, port = rest.rpartition(":")
     host = host.strip("[]")
