@@ -14,7 +14,10 @@ QP, built once, then serves any heading and a reference whose yaw turns.
 
 from __future__ import annotations
 
+import math
+import time
 from dataclasses import dataclass
+from itertools import pairwise
 
 import numpy as np
 
@@ -23,6 +26,8 @@ from mavquad.core.frames import from_heading_frame, to_heading_frame
 from mavquad.estimation.delay import DelayCompensator
 from mavquad.guard import Guard
 from mavquad.planning.flatness import Reference
+
+TICK_STAGES = ("estimate", "reference", "control", "guard")
 
 
 @dataclass
@@ -47,6 +52,8 @@ class TickResult:
     force_ned: np.ndarray  # the external-force estimate
     ref_state: np.ndarray  # the reference (12,) at that tick
     trip: str | None  # why the guard tripped on this tick, or None
+    # wall time of each stage (TICK_STAGES), ms; NaN on a tick that stopped at the estimate
+    stages_ms: tuple[float, ...] = (math.nan,) * 4
 
 
 def command_in_heading_frame(controller, state, ref_state, ref_wrench, ref_wrench_rate):
@@ -74,6 +81,7 @@ class ControlTick:
         self, measurement, measured_tick: int, now_tick: int, uplink_ticks: int = 0
     ) -> TickResult:
         """The command for now_tick, after a measurement of measured_tick (None: none new)."""
+        started = time.perf_counter()
         state, force = self.estimator.update(measurement, measured_tick, now_tick, uplink_ticks)
         acting = self.plan.index(now_tick + uplink_ticks)
         guard = self.guard
@@ -82,8 +90,15 @@ class ControlTick:
             jump_m = filtered.position_innovation_m if measurement is not None else 0.0
             if trip := guard.check_estimate(state, force, jump_m):
                 return TickResult(None, state, force, self.plan.reference.state_at(acting), trip)
+        estimated = time.perf_counter()
         ref_state, ref_wrench, ref_rate = self.plan.reference.window(acting, self.window, force)
+        looked_up = time.perf_counter()
         out = command_in_heading_frame(self.controller, state, ref_state, ref_wrench, ref_rate)
         self.estimator.sent(now_tick, out.wrench)
+        solved = time.perf_counter()
         trip = guard.check_flight(state, ref_state[0], out) if guard is not None else None
-        return TickResult(out, state, force, ref_state[0], trip)
+        stages_ms = tuple(
+            1e3 * (b - a)
+            for a, b in pairwise((started, estimated, looked_up, solved, time.perf_counter()))
+        )
+        return TickResult(out, state, force, ref_state[0], trip, stages_ms)

@@ -89,7 +89,8 @@ def test_identified_file_flies_the_step_without_the_overshoot(tmp_path, hover):
     def worst(summary):
         return max(step["overshoot_pct"] for step in summary["step"].values())
 
-    assert default_summary is None or worst(default_summary) >= 5.0
+    # the default file's worst overshoot has measured 3.8 % to 24.5 % (or no finished flight)
+    assert default_summary is None or worst(identified_summary) < worst(default_summary)
     assert worst(identified_summary) <= 7.5
 
 

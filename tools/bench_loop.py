@@ -34,6 +34,8 @@ from pathlib import Path
 import numpy as np
 
 import mavquad.offboard.flight  # noqa: F401  (the controller daemon's modules, for gc_pause)
+from mavquad.analysis.flightlog import read_csv
+from mavquad.analysis.metrics import percentile_stats
 from mavquad.control.config import ControllerConfig
 from mavquad.core.vehicle import load_vehicle
 from mavquad.heap import freeze_heap
@@ -47,9 +49,13 @@ from mavquad.loopback import (
     spawn,
 )
 from mavquad.planning.missions import pattern_segments
-from mavquad.planning.trajectories import mission
+from mavquad.planning.trajectories import Hover, mission
+from mavquad.sim.physics import Plant
+from mavquad.sim.runner import fly as sim_fly
+from mavquad.tick import TICK_STAGES
 
 TRAJECTORY = "figure8"
+PERCENTILES = (50, 99, 99.9)
 DEADLINE_SHARE = 0.999
 STALL_MS = 2.0  # a busy loop that does not run for this long was kept off the CPU
 POLL_S = 0.2
@@ -100,7 +106,13 @@ def fly(rate_hz: float, flight_s: float, lockstep: bool = False) -> dict:
         if controller.returncode != 0:
             raise RuntimeError(f"mavquad fly failed:\n{fly_err}\n{sitl_err}")
         summary = json.loads((Path(log_dir) / "summary.json").read_text())
+        log = read_csv(csv)
     (t0, c0, s0), (t1, c1, s1) = window[0], window[-1]
+    # where a tick's time goes: each stage of mavquad.tick (wall time), then the rest of the
+    # tick's CPU time (receiving, sending, logging) as what work_ms holds beyond them
+    stages = {s: percentile_stats(log[f"{s}_ms"], PERCENTILES) for s in TICK_STAGES}
+    in_tick = sum(np.nan_to_num(log[f"{s}_ms"]) for s in TICK_STAGES)
+    stages["outside_tick"] = percentile_stats(log["work_ms"] - in_tick, PERCENTILES)
     return {
         "rate_hz": rate_hz,
         "lockstep": lockstep,
@@ -112,6 +124,7 @@ def fly(rate_hz: float, flight_s: float, lockstep: bool = False) -> dict:
         "deadline_share": summary["deadline_share"],
         "tick_late_ms": summary["tick_late_ms"],
         "work_ms": summary["work_ms"],
+        "stages_ms": stages,
         "compute_fits": summary["work_ms"]["p99.9"] < 1e3 / rate_hz,
         "latency_ms": summary["latency_ms"],
         "solve_ms": summary["solve_ms"],
@@ -135,10 +148,23 @@ def gc_pause(repeats: int = 5) -> dict:
 
     tracked, before_ms = len(gc.get_objects()), collect_ms()
     freeze_heap()
+    flight = in_process_flight(vehicle, config)  # what a flight allocates after the freeze
     after_ms = collect_ms()
     gc.unfreeze()
-    del solver  # kept alive, like the daemon's, until measured
-    return {"objects_tracked": tracked, "full_collection_ms": before_ms, "frozen_ms": after_ms}
+    del solver, flight  # kept alive, like the daemon's, until measured
+    return {
+        "objects_tracked": tracked,
+        "full_collection_ms": before_ms,
+        "frozen_ms_after_a_10s_flight": after_ms,
+    }
+
+
+def in_process_flight(vehicle, config) -> object:
+    """A 10 s hover flown in process, kept alive so its objects stay on the heap."""
+    plant = Plant(vehicle, state=np.zeros(12), ground_z_ned_m=1.0)
+    controller = config.build_controller(vehicle)
+    estimator = config.build_estimator(vehicle, np.zeros(12))
+    return sim_fly(vehicle, plant, controller, estimator, Hover(np.zeros(3)), 10.0, config.dt_s)
 
 
 def host_stalls(seconds: float) -> dict:

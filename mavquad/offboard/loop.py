@@ -55,14 +55,20 @@ from mavquad.mavlink.telemetry import STALE_S, Sample, Telemetry
 from mavquad.offboard.outputs import Output
 from mavquad.offboard.recorder import CsvRecorder
 from mavquad.planning.flatness import flat_reference
-from mavquad.tick import ControlTick, Plan
+from mavquad.tick import TICK_STAGES, ControlTick, Plan
 
 # appended to LOG_COLUMNS: how late the tick started (real time: against its phase-locked time,
 # negative when its sample came early; lockstep: after its sample arrived); the
 # CPU time it took to send its setpoint (not wall time, so the host's stalls do not count);
 # time from the telemetry sample's arrival to that setpoint (NaN on ticks without a new
-# sample); 1 on ticks that sent the safe command
-LOG_EXTRA = ("tick_late_ms", "work_ms", "latency_ms", "safe")
+# sample); 1 on ticks that sent the safe command; the wall time of each stage of the tick
+LOG_EXTRA = (
+    "tick_late_ms",
+    "work_ms",
+    "latency_ms",
+    "safe",
+    *(f"{stage}_ms" for stage in TICK_STAGES),
+)
 FLIGHT_COLUMNS = LOG_COLUMNS + LOG_EXTRA
 OPEN_EARLY = 0.5  # real time: a tick takes samples from this share of a period before it is due
 WAIT_LATE = 0.3  # and waits for one until this share after; then it runs on the last
@@ -300,7 +306,7 @@ class ControlLoop:
             self.output.send(out, time_us)
             self.sent += 1
         latency_s = time.monotonic() - sample.arrival_s if fresh else math.nan
-        self._log(sample, out, cpu_s, late_s, latency_s)
+        self._log(sample, out, cpu_s, late_s, latency_s, result.stages_ms)
         if result.trip is not None:
             self.trip = result.trip
             warn(f"guard: {result.trip}: handing the vehicle to the autopilot")
@@ -317,7 +323,9 @@ class ControlLoop:
         self.sent += 1
         self.estimator.sent(self._k, self.hover)
 
-    def _log(self, sample: Sample, out: ControlOutput | None, cpu_s: float, late_s, latency_s):
+    def _log(
+        self, sample, out: ControlOutput | None, cpu_s: float, late_s, latency_s, stages_ms=None
+    ):
         if not self.flying:
             return
         work_s = time.thread_time() - cpu_s
@@ -346,5 +354,6 @@ class ControlLoop:
                 work_s * 1e3,
                 latency_s * 1e3,
                 out is None,
+                *(stages_ms or (math.nan,) * len(TICK_STAGES)),
             )
         )
