@@ -24,7 +24,7 @@ class _Parser(argparse.ArgumentParser):
 
 def _experiment(args) -> int:
     from mavquad.analysis.experiments import NAMES, run_experiment
-    from mavquad.analysis.tables import table_ii, table_iii
+    from mavquad.analysis.tables import table_heading, table_ii, table_iii
     from mavquad.core.vehicle import load_vehicle
 
     if args.name not in (*NAMES, "all"):
@@ -46,7 +46,8 @@ def _experiment(args) -> int:
         return 0
     summary = (
         "Table II: step to (1, 1, 1) m\n\n" + table_ii(results) + "\n\n"
-        "Table III, measured\n\n" + table_iii(results) + "\n"
+        "Table III, measured\n\n" + table_iii(results) + "\n\n"
+        "Start headings\n\n" + table_heading(results) + "\n"
     )
     (out / "summary.md").write_text(summary)
     (out / "summary.json").write_text(json.dumps(results, indent=2))
@@ -93,7 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     exp = sub.add_parser("experiment", help="reproduce the paper's experiments in process")
-    exp.add_argument("name", help="openloop, step, line, helix, noise, wind, mismatch or all")
+    exp.add_argument(
+        "name", help="openloop, step, line, helix, noise, wind, mismatch, heading or all"
+    )
     exp.add_argument("--controller", choices=("mpc", "lqr", "both"), default="both")
     exp.add_argument("--out", default="out", help="output folder (default: out)")
     exp.add_argument("--seed", type=int, default=0)

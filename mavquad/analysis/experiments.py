@@ -23,14 +23,25 @@ from mavquad.core.frames import paper_to_ned
 from mavquad.core.linear import continuous_model
 from mavquad.core.vehicle import Vehicle
 from mavquad.estimation.kalman import MEASURED_POSE, NoiseLevels
+from mavquad.planning.flatness import flat_reference
+from mavquad.planning.heading import NoseAlongPath, Spinning, Turned
 from mavquad.planning.paper import STEP_TARGET_PAPER, step_trajectory
-from mavquad.planning.trajectories import HELIX_PERIOD_S, Helix, Hover, SmoothMove, TrajectorySample
+from mavquad.planning.trajectories import (
+    HELIX_PERIOD_S,
+    Helix,
+    Hover,
+    Segment,
+    Sequence,
+    SmoothMove,
+    TrajectorySample,
+)
 from mavquad.sim.physics import Plant
 from mavquad.sim.runner import fly
 from mavquad.sim.sensors import SensorNoise
 from mavquad.sim.wind import CompositeWind, ConstantWind, DrydenTurbulence
 
-NAMES = ("openloop", "step", "line", "helix", "noise", "wind", "mismatch")
+NAMES = ("openloop", "step", "line", "helix", "noise", "wind", "mismatch", "heading")
+HEADINGS_DEG = (0.0, 45.0, 90.0, 180.0, -135.0)  # start headings of the heading experiment
 WIND_50_KMH_MPS = 50 / 3.6
 WIND_RISE_S = 3.0
 LIGHT_W20_MPS = 15 * 0.514444  # MIL-F-8785C light turbulence: 15 knots at 20 ft
@@ -197,13 +208,59 @@ def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConf
                 for c in ("mpc", "lqr")
             ),
         ]
+    if name == "heading":
+        return heading_runs(vehicle, base, HEADINGS_DEG)
     raise ValueError(f"unknown experiment {name!r}: choose from {', '.join(NAMES)} or all")
+
+
+def heading_runs(vehicle: Vehicle, base: ControllerConfig, headings_deg) -> list[Run]:
+    """The shaped step (MPC and LQR) and the helix (MPC) armed at each heading, each pattern
+    turned with it and measured in its heading frame; and, facing north, references whose yaw
+    moves: the helix flown nose first, a hover turning 360 deg in 8 s."""
+    helix = Helix(paper_to_ned((0.0, 0.0, 1.0)), 1.0, HELIX_PERIOD_S, 0.1)
+    step = step_trajectory(vehicle, base)
+    runs = []
+    for deg in headings_deg:
+        heading = math.radians(deg)
+        for label, pattern, duration_s, controllers, options in (
+            ("step", step, 5.0, ("mpc", "lqr"), {"step_axes": ("x", "y", "z")}),
+            ("helix", helix, 3 * HELIX_PERIOD_S, ("mpc",), {"rmse_after_s": HELIX_PERIOD_S}),
+        ):
+            start = pattern.sample(np.zeros(1)).pos[0]
+            turned = Sequence(start, [Segment(Turned(pattern, heading), duration_s)], heading)
+            runs += [
+                Run(
+                    f"{c}_{label}_{deg:g}",
+                    replace(base, controller=c),
+                    turned,
+                    duration_s,
+                    ground_z_ned_m=5.0,
+                    metrics_options={**options, "heading_rad": heading},
+                    initial_offset=((5, heading),),
+                )
+                for c in controllers
+            ]
+    spin = Spinning(Hover(paper_to_ned((0.0, 0.0, 1.0))), HELIX_PERIOD_S)
+    for label, trajectory in (("helix_nose", NoseAlongPath(helix)), ("hover_spin", spin)):
+        first_yaw = flat_reference(vehicle, trajectory, np.arange(0.0, 1.0, base.dt_s)).state[0, 5]
+        runs.append(
+            Run(
+                f"mpc_{label}",
+                base,
+                trajectory,
+                3 * HELIX_PERIOD_S,
+                ground_z_ned_m=5.0,
+                metrics_options={"rmse_after_s": HELIX_PERIOD_S},
+                initial_offset=((5, first_yaw),),
+            )
+        )
+    return runs
 
 
 def fly_run(vehicle: Vehicle, run: Run, controller=None):
     """Fly one run in process (with `controller` instead of the configured one, if given);
     returns (log, metrics)."""
-    start = run.trajectory.start_ned if hasattr(run.trajectory, "start_ned") else np.zeros(3)
+    start = run.trajectory.sample(np.zeros(1)).pos[0]  # at rest where the reference starts
     initial = np.zeros(12)
     initial[:3] = start
     for index, value in run.initial_offset:

@@ -23,6 +23,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from mavquad.core.frames import turn_xy_pairs
+
 Log = Mapping[str, np.ndarray]
 
 POS_AXES = ("x", "y", "z")
@@ -170,15 +172,21 @@ def flight_metrics(
     vehicle_tilt_limit_deg: float | None = None,
     step_axes: Sequence[str] | None = None,
     rmse_after_s: float = 0.0,
+    heading_rad: float = 0.0,
 ) -> dict:
     """Summarise tracking, attitude, actuator and compute metrics of one flight log.
 
-    Tracking errors use samples with t >= rmse_after_s. With step_axes (e.g. ("x", "y", "z"))
-    a ``step`` entry holds step_response per axis, from the first to the last reference
-    value, timed from the first tick whose reference differs from the initial one (t[0] if
-    none does);
-    ``z`` stays NED, see the module docstring.
+    Position axes are those of the heading frame of heading_rad (x along it, y to its right;
+    north and east at 0).  Tracking errors use samples with t >= rmse_after_s.  With step_axes
+    (e.g. ("x", "y", "z")) a ``step`` entry holds step_response per axis, from the first to
+    the last reference value, timed from the first tick whose reference differs from the
+    initial one (t[0] if none does); ``z`` stays NED, see the module docstring.
     """
+    if heading_rad:
+        log = dict(log)
+        for x, y in (("x", "y"), ("x_ref", "y_ref")):
+            turned = turn_xy_pairs(np.column_stack([log[x], log[y]]), (0,), -heading_rad)
+            log[x], log[y] = turned[:, 0], turned[:, 1]
     t = np.asarray(log["t"], dtype=float)
     max_tilt = _max_tilt_deg(log)
     metrics = {

@@ -145,3 +145,28 @@ def table_iii(results: dict) -> str:
         f"| Implementation | MPC ticks that fell back to LQR, all experiments | {fallbacks} | |"
     )
     return "\n".join(lines)
+
+
+def table_heading(results: dict) -> str:
+    """The step and the helix armed at each start heading (patterns turned with it, measured in
+    its heading frame), and the references whose yaw moves."""
+    runs = results.get("heading", {}).get("runs", {})
+    lines = [
+        "| start heading | MPC step: worst rise / settle / overshoot | LQR step | "
+        "MPC helix RMSE after 1st period, mm |",
+        "|---|---|---|---|",
+    ]
+    headings = [
+        label.removeprefix("mpc_helix_") for label in runs if label.startswith("mpc_helix_")
+    ]
+    for deg in (h for h in headings if h not in ("nose",)):
+        cells = [_worst_step(runs.get(f"{c}_step_{deg}", {})) for c in ("mpc", "lqr")]
+        rmse = _fmt((runs.get(f"mpc_helix_{deg}") or {}).get("rmse_m"), 1e3, 3)
+        lines.append(f"| {deg} deg | {cells[0]} | {cells[1]} | {rmse} |")
+    for label, what in (
+        ("mpc_helix_nose", "helix, nose along the path"),
+        ("mpc_hover_spin", "hover turning 360 deg in 8 s"),
+    ):
+        rmse = _fmt((runs.get(label) or {}).get("rmse_m"), 1e3, 3)
+        lines.append(f"| {what} | | | {rmse} |")
+    return "\n".join(lines)
