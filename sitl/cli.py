@@ -15,6 +15,7 @@ import sys
 from mavquad.core.vehicle import load_vehicle
 from mavquad.mavlink.signing import load_key
 from sitl.config import TABLE_FLAG_HELP, TABLE_FLAGS, build_config, option_fields, read_toml
+from sitl.plants import vehicle_file
 from sitl.server import SitlServer
 
 EXIT_USAGE = 2
@@ -77,7 +78,7 @@ def main(argv=None) -> int:
             stream=sys.stderr,
         )
         key = load_key(config.signing_key) if config.signing_key else None
-        server = SitlServer(config, load_vehicle(config.vehicle), signing_key=key)
+        server = SitlServer(config, load_vehicle(vehicle_file(config)), signing_key=key)
         return asyncio.run(_serve(server))
     except (ValueError, OSError) as exc:  # VehicleError is a ValueError
         print(f"{PROG}: error: {exc}", file=sys.stderr)

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from sitl import profiles
+from sitl import plants, profiles
 
 PROFILES = tuple(profiles.PROFILES)  # the profile names
 LOG_LEVELS = ("debug", "info", "warning", "error")
@@ -50,7 +50,21 @@ class SitlConfig:
     """Everything that configures one SITL run (units in the names where not SI)."""
 
     profile: str = _opt("generic", "autopilot behaviour: generic (actuator setpoints) or px4")
-    vehicle: str = _opt("default", "shipped vehicle name or vehicle TOML path")
+    vehicle: str = _opt(
+        "",
+        "vehicle name or TOML path of the SITL's own loops and mixer (empty: the plant's own, "
+        "'default' or the RotorPy vehicle's file)",
+    )
+    physics: str = _opt(
+        "builtin",
+        "plant: builtin (mavquad's physics) or rotorpy (RotorPy's Multirotor, extra '.[rotorpy]'; "
+        "its steps are slow: see the README for the rates it sustains)",
+    )
+    rotorpy_vehicle: str = _opt(
+        "hummingbird", f"with --physics rotorpy: one of {', '.join(plants.ROTORPY_VEHICLES)}"
+    )
+    plant_mass_scale: float = _opt(1.0, "the plant's mass over the vehicle file's (mismatch)")
+    plant_inertia_scale: float = _opt(1.0, "the plant's inertia over the vehicle file's")
     start_ned: tuple[float, float, float] = _opt((0.0, 0.0, 0.0), "start position N E D, m")
     start_yaw_deg: float = _opt(0.0, "start heading, deg")
     offboard: str = _opt("udpout:127.0.0.1:14540", "offboard link connection string")
@@ -89,6 +103,11 @@ class SitlConfig:
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
             raise ValueError(f"profile must be one of {PROFILES}, got {self.profile!r}")
+        if self.physics not in plants.PHYSICS:
+            raise ValueError(f"physics must be one of {plants.PHYSICS}, got {self.physics!r}")
+        if self.rotorpy_vehicle not in plants.ROTORPY_VEHICLES:
+            names, got = tuple(plants.ROTORPY_VEHICLES), self.rotorpy_vehicle
+            raise ValueError(f"rotorpy_vehicle must be one of {names}, got {got!r}")
         if self.log_level not in LOG_LEVELS:
             raise ValueError(f"log_level must be one of {LOG_LEVELS}, got {self.log_level!r}")
         for name in (
@@ -104,6 +123,8 @@ class SitlConfig:
             "takeoff_altitude_m",
             "disarm_preflight_s",
             "summary_period_s",
+            "plant_mass_scale",
+            "plant_inertia_scale",
         ):
             _check(name, getattr(self, name), lambda v: v > 0, "> 0")
         for name in ("attitude_rate_hz", "position_rate_hz", "global_position_rate_hz"):

@@ -17,12 +17,12 @@ from pymavlink.dialects.v20 import common as mavlink2
 from mavquad.core.frames import rotation_body_to_ned
 from mavquad.core.mixer import Mixer
 from mavquad.core.vehicle import GRAVITY_MPS2, Vehicle
-from mavquad.sim.physics import Plant
 from mavquad.sim.sensors import SensorNoise
 from mavquad.sim.wind import wind_from_config
 from sitl.autopilot import InnerLoops, PositionController, gains_for_vehicle
 from sitl.commander import Commander
 from sitl.config import SitlConfig
+from sitl.plants import build_plant
 from sitl.profiles import Mode, Profile
 from sitl.setpoints import ActuatorSetpoint, AttitudeSetpoint
 
@@ -63,7 +63,7 @@ class Simulator:
         north, east, down = config.start_ned
         state = [north, east, down, 0.0, 0.0, math.radians(config.start_yaw_deg)] + [0.0] * 6
         self.dt_s = config.physics_dt_s
-        self.plant = Plant(vehicle, build_wind(config), self.dt_s, state)
+        self.plant = build_plant(config, vehicle, build_wind(config), state)
         self.noise = build_noise(config)
         self.commander = Commander(profile, config)
         if not self.plant.on_ground:
