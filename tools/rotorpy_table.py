@@ -52,6 +52,10 @@ SCENARIOS = {
     ),
 }
 FLIGHT_TIMEOUT_S = 600.0
+# the SITL waits this long for the controller's echo before time runs anyway: on a loaded
+# machine the controller's start alone can take longer than the 1 s default, and a vehicle
+# whose time ran free while the controller ticked in lockstep flies a different flight
+LOCKSTEP_TIMEOUT_S = "60"
 
 
 def plant_flags(plant: str) -> tuple[str, list[str]]:
@@ -83,6 +87,8 @@ def fly(out: Path, plant: str, controller: str, scenario: str) -> dict:
         "--gcs",
         "none",
         "--lockstep",
+        "--lockstep-timeout-s",
+        LOCKSTEP_TIMEOUT_S,
         *sitl_flags,
         *extra,
     ]
