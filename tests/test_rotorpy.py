@@ -211,8 +211,6 @@ def test_step_over_mavlink_on_rotorpys_px4_quad_lockstep(tmp_path):
     sitl = _sitl(
         port,
         "--lockstep",
-        "--lockstep-timeout-s",
-        "60",  # a loaded machine can take longer than 1 s to start the controller
         "--physics",
         "rotorpy",
         "--rotorpy-vehicle",

@@ -52,10 +52,9 @@ SCENARIOS = {
     ),
 }
 FLIGHT_TIMEOUT_S = 600.0
-# the SITL waits this long for the controller's echo before time runs anyway: on a loaded
-# machine the controller's start alone can take longer than the 1 s default, and a vehicle
-# whose time ran free while the controller ticked in lockstep flies a different flight
-LOCKSTEP_TIMEOUT_S = "60"
+ATTEMPTS = 3  # a flight whose lockstep did not hold is flown again, at most this often
+FREE_RUN = "running in real time"  # the SITL's log lines when time runs without the controller
+LOCKED = "echoes are back"
 
 
 def plant_flags(plant: str) -> tuple[str, list[str]]:
@@ -72,8 +71,29 @@ def plant_flags(plant: str) -> tuple[str, list[str]]:
     )
 
 
+def lockstep_held(sitl_log: str) -> bool:
+    """Whether the SITL locked to the controller and never ran free after that.
+
+    Before the controller's first echo the SITL runs in real time (the protocol); on a loaded
+    machine a controller slow to answer makes it run free again, and that flight is not the
+    deterministic one the table stands for.
+    """
+    lines = sitl_log.splitlines()
+    locked = [i for i, line in enumerate(lines) if LOCKED in line]
+    return bool(locked) and not any(FREE_RUN in line for line in lines[locked[0] :])
+
+
 def fly(out: Path, plant: str, controller: str, scenario: str) -> dict:
-    """One lockstep flight over MAVLink; its summary.json and the log folder."""
+    """One lockstep flight over MAVLink whose lockstep held; its summary.json."""
+    for attempt in range(1, ATTEMPTS + 1):
+        summary = fly_once(out, plant, controller, scenario)
+        if lockstep_held((out / "sitl.log").read_text()):
+            return summary | {"attempts": attempt}
+    raise RuntimeError(f"{out}: lockstep did not hold in {ATTEMPTS} attempts (see sitl.log)")
+
+
+def fly_once(out: Path, plant: str, controller: str, scenario: str) -> dict:
+    """One lockstep flight over MAVLink; its summary.json."""
     vehicle, sitl_flags = plant_flags(plant)
     trajectory, extra = SCENARIOS[scenario]
     out.mkdir(parents=True, exist_ok=True)
@@ -87,8 +107,6 @@ def fly(out: Path, plant: str, controller: str, scenario: str) -> dict:
         "--gcs",
         "none",
         "--lockstep",
-        "--lockstep-timeout-s",
-        LOCKSTEP_TIMEOUT_S,
         *sitl_flags,
         *extra,
     ]
@@ -154,6 +172,7 @@ def measure(out: Path, plant: str, controller: str) -> dict:
             "exit_code": summary["exit_code"],
             "real_time_factor": summary["real_time_factor"],
             "missed_deadlines": summary["missed_deadlines"],
+            "attempts": summary["attempts"],
         }
         if scenario == "step":
             row["step"] = worst_step(summary["step"])
