@@ -116,6 +116,7 @@ def test_the_ground_carries_the_vehicle_until_thrust_exceeds_weight():
 def test_landing_rests_level_and_keeps_heading():
     start = [0.0, 0.0, -0.05, 0.1, -0.1, 0.7, 0.3, 0.0, 1.0, 0.5, 0.5, 0.0]
     plant, _ = plant_for("px4_sihsim_quadx", state=start)
+    plant.stop_rotors()  # it starts in the air at hover thrust, which would hold it up
     plant.advance(0.1)
     assert plant.on_ground
     assert plant.x[2] == 0.0 and plant.x[3] == 0.0 and plant.x[4] == 0.0

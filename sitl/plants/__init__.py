@@ -15,6 +15,7 @@ from mavquad.sim.physics import Plant
 
 if TYPE_CHECKING:
     from sitl.config import SitlConfig
+    from sitl.plants.rotorpy_plant import RotorPyPlant
 
 PHYSICS = ("builtin", "rotorpy")
 # RotorPy's vehicles (rotorpy/vehicles/<name>_params.py) -> the mavquad vehicle file derived
@@ -34,7 +35,7 @@ def vehicle_file(config: SitlConfig) -> str:
     return ROTORPY_VEHICLES[config.rotorpy_vehicle] if config.physics == "rotorpy" else "default"
 
 
-def build_plant(config: SitlConfig, vehicle: Vehicle, wind, state) -> Plant:
+def build_plant(config: SitlConfig, vehicle: Vehicle, wind, state) -> Plant | RotorPyPlant:
     """The configured backend, started in state, its mass and inertia scaled as configured."""
     mass_scale, inertia_scale = config.plant_mass_scale, config.plant_inertia_scale
     if config.physics == "builtin":

@@ -106,8 +106,8 @@ class RotorPyPlant:
         speed = self._w_min if self.on_ground else hover_radps
         self._state = {"wind": np.zeros(3), "rotor_speeds": np.full(4, speed)}
         self._set_state(x)
-        self._control = {"cmd_motor_thrusts": np.zeros(4)}
-        self.stop_rotors()
+        # as the built-in plant: rotors still on the ground, held at hover speed in the air
+        self._control = {"cmd_motor_thrusts": np.full(4, self._k_thrust * speed**2)}
 
     # --- the Plant interface -------------------------------------------------------------------
 
