@@ -1,7 +1,8 @@
 # mavquad: `make demo` flies the built-in SITL over MAVLink, `make test` runs lint and the tests,
 # `make experiments` reproduces the paper's experiments in process, `make bench` times the MPC.
 # Each creates the virtual environment in .venv and installs the package into it first: what it
-# runs needs, and only `make test` the test extras (pytest, ruff, cvxpy, mavsdk) besides.
+# runs needs: `make demo` and `make experiments` the package alone, `make test` and `make bench`
+# the test extras (pytest, ruff, cvxpy, mavsdk, rotorpy) besides.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -30,7 +31,7 @@ test: $(BIN)/.installed
 	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -q
 
-bench: $(BIN)/.installed-run
+bench: $(BIN)/.installed
 	$(BIN)/python tools/bench_mpc.py --json
 
 clean:
