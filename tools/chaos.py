@@ -32,10 +32,18 @@ from pymavlink import mavutil
 
 from mavquad.analysis.flightlog import read_csv
 from mavquad.analysis.metrics import flight_metrics
-from mavquad.loopback import fly_command, free_udp_port, sitl_command, sitl_links, spawn, stop
+from mavquad.loopback import (
+    flood_command,
+    fly_command,
+    free_udp_port,
+    sitl_command,
+    sitl_links,
+    spawn,
+    start_relay,
+    stop,
+)
 from sitl.profiles import GENERIC, Mode
 
-PYTHON = sys.executable
 HOLD, LAND, EXTERNAL = (GENERIC.custom_mode(m) for m in (Mode.HOLD, Mode.LAND, Mode.EXTERNAL))
 
 
@@ -53,21 +61,7 @@ class Flight:
         self.processes = {}
         self.gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{self.gcs_port}", source_system=255)
         if relay_args:
-            self.processes["relay"] = spawn(
-                [
-                    PYTHON,
-                    "-m",
-                    "sitl.relay",
-                    "--listen",
-                    f"127.0.0.1:{vehicle_target}",
-                    "--forward",
-                    f"127.0.0.1:{self.controller_port}",
-                    *relay_args,
-                ],
-                stdout=subprocess.PIPE,
-                text=True,
-            )
-            self.processes["relay"].stdout.readline()  # {"listening": ...}
+            self.processes["relay"] = start_relay(vehicle_target, self.controller_port, *relay_args)
         self.relay_started = time.monotonic()
         links = sitl_links(vehicle_target, self.sitl_port, gcs=self.gcs_port)
         self.processes["sitl"] = spawn(
@@ -144,20 +138,9 @@ def scenario_clean(folder: Path) -> dict:
 
 def scenario_flood(folder: Path, rate: int, seconds: float) -> dict:
     flight = Flight(folder)
+    flood_args = ("--rate", str(rate), "--seconds", str(seconds), "--json")
     flood = subprocess.run(
-        [
-            PYTHON,
-            "tools/flood.py",
-            f"127.0.0.1:{flight.sitl_port}",
-            "--rate",
-            str(rate),
-            "--seconds",
-            str(seconds),
-            "--json",
-        ],
-        capture_output=True,
-        text=True,
-        check=False,
+        flood_command(flight.sitl_port, *flood_args), capture_output=True, text=True, check=False
     )
     flight.wait_flight()
     result = flight.finish()

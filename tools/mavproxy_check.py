@@ -22,7 +22,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from mavquad.loopback import free_udp_port, stop
+from mavquad.loopback import free_udp_port, sitl_command, sitl_links, spawn, stop
 from sitl.profiles import PROFILES
 
 COMMANDS = "param fetch"  # MAVProxy saves what it received to mav.parm in its folder
@@ -36,13 +36,9 @@ def run(profile: str, seconds: float) -> dict:
     port = free_udp_port()
     with tempfile.TemporaryDirectory(prefix="mavquad-mavproxy-") as tmp:
         stats_file = Path(tmp) / "sitl.json"
-        sitl = subprocess.Popen(
-            [sys.executable, "-m", "sitl.cli", "--profile", profile, "--offboard", "none"]
-            + ["--gcs", f"udpout:127.0.0.1:{port}", "--gcs-source-port", "0"]
-            + ["--stats-file", str(stats_file)],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
+        links = sitl_links(None, gcs=port)  # the ground-station link only
+        command = sitl_command("--profile", profile, *links, "--stats-file", str(stats_file))
+        sitl = spawn(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             done = subprocess.run(
                 [mavproxy, f"--master=udpin:127.0.0.1:{port}", "--non-interactive"]

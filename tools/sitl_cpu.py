@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
+import select
 import socket
 import subprocess
 import sys
@@ -24,12 +24,12 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mavquad.analysis.metrics import percentile_stats
 from mavquad.core.vehicle import load_vehicle
-from mavquad.loopback import cpu_s, stop
+from mavquad.loopback import cpu_s, flood_command, sitl_command, sitl_links, spawn, stop
 from mavquad.offboard.outputs import hover_controls
 
 HOVER_THRUST = float(hover_controls(load_vehicle())[3])
 TIMESYNC_PERIOD_S = 0.1
-FLOOD = os.path.join(os.path.dirname(os.path.abspath(__file__)), "flood.py")
+START_TIMEOUT_S = 15.0  # the SITL's first packet; its imports alone take ~0.5 s when idle
 
 
 def _bound_socket() -> socket.socket:
@@ -47,27 +47,13 @@ def main() -> int:
     parser.add_argument("sitl_args", nargs="*", help="extra mavquad-sitl flags (after --)")
     args = parser.parse_args()
     offboard, gcs = _bound_socket(), _bound_socket()
-    command = [
-        sys.executable,
-        "-m",
-        "sitl.cli",
-        "--offboard",
-        f"udpout:127.0.0.1:{offboard.getsockname()[1]}",
-        "--offboard-source-port",
-        "0",
-        "--gcs",
-        f"udpout:127.0.0.1:{gcs.getsockname()[1]}",
-        "--gcs-source-port",
-        "0",
-        "--log-level",
-        "warning",
-        *args.sitl_args,
-    ]
-    proc = subprocess.Popen(command)
+    links = sitl_links(offboard.getsockname()[1], 0, gcs=gcs.getsockname()[1])
+    proc = spawn(sitl_command(*links, "--log-level", "warning", *args.sitl_args))
     mav = mavlink2.MAVLink(None, 255, 191)
     px4 = "px4" in args.sitl_args
     try:
-        time.sleep(2.0)  # imports and first packets
+        if not select.select([offboard], [], [], START_TIMEOUT_S)[0]:
+            raise SystemExit(f"sitl_cpu: no packet from the SITL within {START_TIMEOUT_S:g} s")
         sitl_address = offboard.recvfrom(4096)[1]
 
         def send(msg):
@@ -81,11 +67,8 @@ def main() -> int:
                 pass
         flood = None
         if args.flood_rate > 0:
-            target = f"{sitl_address[0]}:{sitl_address[1]}"
-            flood_args = ["--rate", str(args.flood_rate), "--seconds", str(args.seconds)]
-            flood = subprocess.Popen(
-                [sys.executable, FLOOD, target, *flood_args, "--json"], stdout=subprocess.PIPE
-            )
+            flood_args = ("--rate", str(args.flood_rate), "--seconds", str(args.seconds), "--json")
+            flood = spawn(flood_command(sitl_address[1], *flood_args), stdout=subprocess.PIPE)
         round_trips_ms: list[float] = []
         timesyncs = 0
         cpu0, wall0 = cpu_s(proc.pid), time.monotonic()
