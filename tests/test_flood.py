@@ -11,11 +11,10 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 
-from test_integration import fly_command, start_sitl
+from test_integration import FLY_TIMEOUT_S, fly_command, start_sitl
 
-from mavquad.loopback import free_udp_port, stop
+from mavquad.loopback import flood_command, free_udp_port, spawn, stop
 
 FLOOD_RATE, FLOOD_S = 10_000, 30.0
 FLOODED_HELIX_S = FLOOD_S + 2.0  # take-off (~2 s) and the helix, all under the flood
@@ -26,27 +25,29 @@ def _fly_helix(tmp_path, name: str, helix_s: float, flood: bool) -> tuple[dict, 
     """(controller summary, SITL stats, flood report) of one real-time helix."""
     port, sitl_port = free_udp_port(), free_udp_port()
     stats_file, log_dir = tmp_path / f"{name}-sitl.json", tmp_path / name
+    sitl_log = tmp_path / f"{name}-sitl.log"
     sitl = start_sitl(
         port, "generic", False, None, "--offboard-source-port", str(sitl_port),
-        "--stats-file", str(stats_file),
+        "--stats-file", str(stats_file), log_path=sitl_log,
     )  # fmt: skip
     flooder, report = None, {}
     try:
-        controller = subprocess.Popen(
+        # the controller's output is read as it comes (communicate), the flood's is one line
+        controller = spawn(
             fly_command(port, log_dir, "helix", False, "--duration", str(helix_s)),
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
         )
         if flood:
-            flooder = subprocess.Popen(
-                [sys.executable, "tools/flood.py", f"127.0.0.1:{sitl_port}", "--json"]
-                + ["--rate", str(FLOOD_RATE), "--seconds", str(FLOOD_S)],
+            flood_args = ("--rate", str(FLOOD_RATE), "--seconds", str(FLOOD_S), "--json")
+            flooder = spawn(
+                flood_command(sitl_port, *flood_args),
                 stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE,
                 text=True,
             )
-        _, err = controller.communicate(timeout=helix_s + 90)
+        _, err = controller.communicate(timeout=FLY_TIMEOUT_S)
         if flooder is not None:
             out, flood_err = flooder.communicate(timeout=60)
             assert flooder.returncode == 0, flood_err
@@ -56,7 +57,7 @@ def _fly_helix(tmp_path, name: str, helix_s: float, flood: bool) -> tuple[dict, 
             stop(flooder)
         sitl_rc = stop(sitl)
     assert controller.returncode == 0, err[-3000:]
-    assert sitl_rc == 0
+    assert sitl_rc == 0, sitl_log.read_text()[-3000:]
     summary = json.loads((log_dir / "summary.json").read_text())
     return summary, json.loads(stats_file.read_text()), report
 

@@ -1,5 +1,5 @@
 """`mavquad fly` against real `mavquad-sitl` processes on faulty links: signing, delay and loss
-through `sitl.relay`, a blackout in flight.
+through `sitl.relay`, a blackout in flight, a SITL killed and restarted in flight.
 
 Each test starts its own daemons on free loopback ports; waits are on conditions with timeouts.
 """
@@ -15,13 +15,11 @@ import time
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
-from test_integration import PYTHON, fly_command, start_sitl
+from test_integration import fly_command, run_fly, start_sitl
 
 from mavquad.analysis.flightlog import read_csv
-from mavquad.loopback import free_udp_port, stop
+from mavquad.loopback import free_udp_port, spawn, start_relay, stop
 from mavquad.mavlink.telemetry import Telemetry
-
-FLY_TIMEOUT_S = 120
 
 
 def _key_file(tmp_path):
@@ -31,30 +29,6 @@ def _key_file(tmp_path):
     return path
 
 
-def _start_relay(listen: int, forward: int, *impairment) -> subprocess.Popen:
-    """A relay vehicle -> controller, once it listens (its first stdout line)."""
-    relay = subprocess.Popen(
-        [PYTHON, "-m", "sitl.relay", "--listen", f"127.0.0.1:{listen}"]
-        + ["--forward", f"127.0.0.1:{forward}", "--seed", "1", *impairment],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    line = relay.stdout.readline()  # blocks until it prints or dies (EOF)
-    assert "listening" in line, relay.communicate(timeout=5)[1]
-    return relay
-
-
-def _fly(port: int, log_dir, trajectory: str, *extra) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        fly_command(port, log_dir, trajectory, False, *extra),
-        capture_output=True,
-        text=True,
-        timeout=FLY_TIMEOUT_S,
-        check=False,
-    )
-
-
 def _fly_through_relay(
     tmp_path, name: str, trajectory: str, relay_args, fly_args, profile: str = "generic"
 ):
@@ -62,18 +36,21 @@ def _fly_through_relay(
     with its log as "output")."""
     relay_port, port = free_udp_port(), free_udp_port()
     log_dir, stats_file = tmp_path / name, tmp_path / f"{name}-sitl.json"
-    relay = _start_relay(relay_port, port, *relay_args)
-    sitl = start_sitl(relay_port, profile, False, None, "--stats-file", str(stats_file))
+    sitl_log = tmp_path / f"{name}-sitl.log"
+    relay = start_relay(relay_port, port, "--seed", "1", *relay_args)
+    sitl = start_sitl(
+        relay_port, profile, False, None, "--stats-file", str(stats_file), log_path=sitl_log
+    )
     try:
-        done = _fly(port, log_dir, trajectory, *fly_args)
+        done = run_fly(port, log_dir, trajectory, False, *fly_args)
     finally:
         sitl_rc, relay_rc = stop(sitl), stop(relay)
     assert done.returncode == 0, done.stderr[-3000:]
-    assert sitl_rc == 0 and relay_rc == 0
+    assert sitl_rc == 0 and relay_rc == 0, sitl_log.read_text()[-3000:]
     summary = json.loads((log_dir / "summary.json").read_text())
     metrics = json.loads((log_dir / "metrics.json").read_text())["flight"]
     sitl_stats = json.loads(stats_file.read_text())
-    sitl_stats["output"] = sitl.stdout.read()
+    sitl_stats["output"] = sitl_log.read_text()
     return done, summary, metrics, sitl_stats
 
 
@@ -108,7 +85,7 @@ def test_time_boot_ms_going_back_counts_as_a_restart():
 def test_bad_signing_key_is_one_line_and_exit_2(tmp_path):
     key = _key_file(tmp_path)
     os.chmod(key, 0o644)
-    done = _fly(free_udp_port(), tmp_path / "log", "hover", "--signing-key", str(key))
+    done = run_fly(free_udp_port(), tmp_path / "log", "hover", False, "--signing-key", str(key))
     assert done.returncode == 2
     assert done.stderr.strip().count("\n") == 0 and "chmod 600" in done.stderr
     assert key.read_text().strip() not in done.stderr
@@ -122,9 +99,7 @@ def test_signed_lockstep_hover(tmp_path):
     sitl = start_sitl(port, "generic", True, None, "--signing-key", str(key))
     log_dir = tmp_path / "log"
     try:
-        done = _fly(
-            port, log_dir, "hover", "--lockstep", "--duration", "1", "--signing-key", str(key)
-        )
+        done = run_fly(port, log_dir, "hover", True, "--duration", "1", "--signing-key", str(key))
     finally:
         stop(sitl)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -142,7 +117,7 @@ def test_unsigned_controller_is_not_heard_by_a_signing_sitl(tmp_path):
     port = free_udp_port()
     sitl = start_sitl(port, "generic", True, None, "--signing-key", str(_key_file(tmp_path)))
     try:
-        done = _fly(port, tmp_path / "log", "hover", "--lockstep", "--heartbeat-timeout-s", "3")
+        done = run_fly(port, tmp_path / "log", "hover", True, "--heartbeat-timeout-s", "3")
     finally:
         stop(sitl)
     assert done.returncode == 1, done.stderr[-3000:]
@@ -228,15 +203,6 @@ def _wait_for_rows(csv_path, rows: int, timeout_s: float) -> None:
         time.sleep(0.1)
 
 
-def _start_fly(port: int, log_dir, *extra) -> subprocess.Popen:
-    return subprocess.Popen(
-        fly_command(port, log_dir, "hover", False, *extra),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-
-
 def test_a_restarted_sitl_is_taken_over_again_after_a_new_handshake(tmp_path):
     """kill -9 of the SITL in flight and a new one on the same port: its time_boot_ms starts
     over; the controller notices, writes the first flight's logs, runs the handshake again and
@@ -244,8 +210,10 @@ def test_a_restarted_sitl_is_taken_over_again_after_a_new_handshake(tmp_path):
     port = free_udp_port()
     first_stats, second_stats = tmp_path / "first.json", tmp_path / "second.json"
     sitl = start_sitl(port, "generic", False, None, "--stats-file", str(first_stats))
-    log_dir = tmp_path / "log"
-    controller = _start_fly(port, log_dir, "--duration", "4")
+    log_dir, controller_log = tmp_path / "log", tmp_path / "fly.log"
+    with open(controller_log, "w") as log:  # a file, not a pipe it could block on
+        command = fly_command(port, log_dir, "hover", False, "--duration", "4")
+        controller = spawn(command, stdout=subprocess.DEVNULL, stderr=log)
     second = None
     try:
         _wait_for(first_stats, _flying, 30.0)
@@ -253,7 +221,8 @@ def test_a_restarted_sitl_is_taken_over_again_after_a_new_handshake(tmp_path):
         sitl.send_signal(signal.SIGKILL)
         sitl.wait(timeout=10)
         second = start_sitl(port, "generic", False, None, "--stats-file", str(second_stats))
-        _, err = controller.communicate(timeout=60)
+        controller.wait(timeout=60)
+        err = controller_log.read_text()
         assert controller.returncode == 0, err[-3000:]
         assert "the vehicle restarted" in err and "handshake again" in err
         after = json.loads((log_dir / "restart-1" / "summary.json").read_text())
@@ -267,26 +236,3 @@ def test_a_restarted_sitl_is_taken_over_again_after_a_new_handshake(tmp_path):
         stop(sitl)
         if second is not None:
             stop(second)
-
-
-def test_second_controller_flies_after_the_first_was_killed(tmp_path):
-    """kill -9 of a controller in flight: the SITL holds, lands and disarms; a new `mavquad fly`
-    on the same port then flies the vehicle again."""
-    port = free_udp_port()
-    stats_file = tmp_path / "sitl.json"
-    sitl = start_sitl(
-        port, "generic", False, None, "--stats-file", str(stats_file), "--hold-before-land-s", "1"
-    )
-    first = _start_fly(port, tmp_path / "first", "--duration", "60")
-    try:
-        _wait_for(stats_file, _flying, 30.0)
-        first.send_signal(signal.SIGKILL)
-        first.wait(timeout=10)
-        _wait_for(stats_file, lambda s: s["failsafe"], 10.0)
-        _wait_for(stats_file, lambda s: not s["armed"], 30.0)
-        done = _fly(port, tmp_path / "second", "hover", "--duration", "2")
-        assert done.returncode == 0, done.stderr[-3000:]
-        assert json.loads((tmp_path / "second" / "summary.json").read_text())["ticks"] > 300
-    finally:
-        first.kill()
-        stop(sitl)

@@ -1,8 +1,8 @@
 """The two daemons together: `mavquad-sitl` and `mavquad fly` as real processes on loopback.
 
 Both profiles fly the paper's step and the helix in lockstep and in real time, with metrics
-within margins of the in-process results; the SITL fails safe when the controller is killed;
-the controller flies on through a telemetry blackout; the tlog holds both directions.
+within margins of the in-process results; the SITL fails safe when the controller is killed,
+and a second controller then flies it again; the tlog holds both directions.
 """
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
-import sys
 import time
+from pathlib import Path
 
 import pytest
 from pymavlink import mavutil
@@ -19,14 +19,25 @@ from pymavlink import mavutil
 from mavquad import loopback
 from mavquad.loopback import free_udp_port, sitl_command, sitl_links, spawn, stop
 
-PYTHON = sys.executable
+FLY_TIMEOUT_S = 300  # a real-time flight on a loaded host; a hang fails here, not in CI's limit
 
 
-def start_sitl(port: int, profile: str, lockstep: bool, gcs_port: int | None = None, *extra):
-    """mavquad-sitl sending to 127.0.0.1:port, its log (stdout and stderr) piped."""
+def start_sitl(
+    port: int,
+    profile: str,
+    lockstep: bool,
+    gcs_port: int | None = None,
+    *extra: str,
+    log_path: Path | None = None,
+) -> subprocess.Popen:
+    """mavquad-sitl sending to 127.0.0.1:port, its log (stdout and stderr) written to log_path
+    or dropped: never a pipe, which a daemon blocks on once it is full and nobody reads it."""
     flags = ["--profile", profile, *sitl_links(port, 0, gcs_port)]
     command = sitl_command(*flags, *(["--lockstep"] if lockstep else []), *extra)
-    return spawn(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    if log_path is None:
+        return spawn(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    with open(log_path, "w") as log:  # the daemon holds its own copy of the descriptor
+        return spawn(command, stdout=log, stderr=subprocess.STDOUT)
 
 
 def fly_command(port: int, log_dir, trajectory: str, lockstep: bool, *extra):
@@ -35,21 +46,23 @@ def fly_command(port: int, log_dir, trajectory: str, lockstep: bool, *extra):
     )
 
 
+def run_fly(port: int, log_dir, trajectory: str, lockstep: bool, *extra):
+    """`mavquad fly` (fly_command's) run to its end, its output captured as text."""
+    command = fly_command(port, log_dir, trajectory, lockstep, *extra)
+    return subprocess.run(
+        command, capture_output=True, text=True, timeout=FLY_TIMEOUT_S, check=False
+    )
+
+
 def fly(tmp_path, profile: str, trajectory: str, lockstep: bool, *extra) -> tuple[dict, dict]:
-    port = free_udp_port()
-    sitl = start_sitl(port, profile, lockstep)
+    port, sitl_log = free_udp_port(), tmp_path / "sitl.log"
+    sitl = start_sitl(port, profile, lockstep, log_path=sitl_log)
     try:
-        done = subprocess.run(
-            fly_command(port, tmp_path, trajectory, lockstep, *extra),
-            capture_output=True,
-            text=True,
-            timeout=300,
-            check=False,
-        )
+        done = run_fly(port, tmp_path, trajectory, lockstep, *extra)
     finally:
         sitl_rc = stop(sitl)
     assert done.returncode == 0, done.stderr[-2000:]
-    assert sitl_rc == 0
+    assert sitl_rc == 0, sitl_log.read_text()[-2000:]
     summary = json.loads((tmp_path / "summary.json").read_text())
     metrics = json.loads((tmp_path / "metrics.json").read_text())["flight"]
     return summary, metrics
@@ -120,20 +133,25 @@ def _watch_modes(gcs: mavutil.mavfile, until, timeout_s: float) -> list:
     return history
 
 
-def test_sitl_fails_safe_when_the_controller_is_killed(tmp_path):
-    """kill -9 of the controller in flight: the SITL holds, then lands and disarms."""
+def test_a_killed_controller_leaves_the_vehicle_safe_and_a_second_one_flies_it(tmp_path):
+    """kill -9 of the controller in flight: the SITL holds, then lands and disarms, and the CSV
+    written up to the kill reads back whole; a new `mavquad fly` on the same port then flies
+    the vehicle again, and it ends landed and disarmed."""
     port, gcs_port = free_udp_port(), free_udp_port()
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255)
-    sitl = start_sitl(port, "generic", False, gcs_port, "--hold-before-land-s", "1.0")
-    controller = subprocess.Popen(
-        fly_command(port, tmp_path, "hover", False, "--duration", "60"),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+    sitl_log, first = tmp_path / "sitl.log", tmp_path / "first"
+    sitl = start_sitl(
+        port, "generic", False, gcs_port, "--hold-before-land-s", "1.0", log_path=sitl_log
     )
+    with open(tmp_path / "first.log", "w") as log:
+        command = fly_command(port, first, "hover", False, "--duration", "60")
+        controller = spawn(command, stdout=log, stderr=subprocess.STDOUT)
     try:
         flying = _watch_modes(gcs, lambda h: h and h[-1] == (1, True), 30.0)  # armed, EXTERNAL
         assert flying and flying[-1] == (1, True), flying[-5:]
-        time.sleep(1.0)  # let it climb off the ground before the controller dies
+        off_the_ground = "LOCAL_POSITION_NED.z < -0.5"  # half the 1 m take-off, NED
+        climbed = gcs.recv_match(condition=off_the_ground, blocking=True, timeout=30.0)
+        assert climbed is not None, "the vehicle did not climb"
         controller.send_signal(signal.SIGKILL)
         controller.wait(timeout=10)
         after = _watch_modes(gcs, lambda h: h and not h[-1][1], 60.0)
@@ -141,10 +159,18 @@ def test_sitl_fails_safe_when_the_controller_is_killed(tmp_path):
         assert 2 in modes and 3 in modes, after  # HOLD, then LAND
         assert modes.index(2) < modes.index(3)
         assert after[-1][1] is False  # disarmed on the ground
-        # the CSV written up to the kill reads back whole
-        rows = (tmp_path / "flight.csv").read_text().strip().splitlines()
+        rows = (first / "flight.csv").read_text().strip().splitlines()
         assert len(rows) > 10 and all(len(r.split(",")) == len(rows[0].split(",")) for r in rows)
+        done = run_fly(port, tmp_path / "second", "hover", False, "--duration", "2")
+        assert done.returncode == 0, done.stderr[-3000:]
+        summary = json.loads((tmp_path / "second" / "summary.json").read_text())
+        assert summary["ticks"] > 300  # take-off, the 2 s hover and the landing at 100 Hz
+        while gcs.recv_match(blocking=False) is not None:  # what queued during the flight
+            pass
+        landed = _watch_modes(gcs, lambda h: bool(h), 10.0)
+        assert landed and landed[-1][1] is False, landed  # disarmed again
     finally:
         controller.kill()
-        stop(sitl)
+        sitl_rc = stop(sitl)
         gcs.close()
+    assert sitl_rc == 0, sitl_log.read_text()[-3000:]
