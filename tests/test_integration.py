@@ -97,17 +97,22 @@ def test_step_with_attitude_setpoints_through_the_px4_loops(tmp_path):
     assert metrics["max_tilt_deg"] <= 46.0
 
 
-@pytest.mark.parametrize("profile", ["generic", "px4"])
-def test_helix_over_mavlink_lockstep(tmp_path, profile):
-    summary, _ = fly(tmp_path, profile, "helix", lockstep=True)
-    assert summary["pattern"]["rmse_m"] <= (0.005 if profile == "generic" else 0.01)
-    assert summary["real_time_factor"] > 1.0  # lockstep runs faster than real time
+# helix RMSE bounds (m) by profile and lockstep; real time shares two cores with what else runs
+HELIX_RMSE_M = {
+    ("generic", True): 0.005,
+    ("px4", True): 0.01,
+    ("generic", False): 0.03,
+    ("px4", False): 0.06,
+}
 
 
 @pytest.mark.parametrize("profile", ["generic", "px4"])
-def test_helix_over_mavlink_realtime(tmp_path, profile):
-    summary, _ = fly(tmp_path, profile, "helix", lockstep=False)
-    assert summary["pattern"]["rmse_m"] <= (0.03 if profile == "generic" else 0.06)
+@pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "realtime"])
+def test_helix_over_mavlink(tmp_path, profile, lockstep):
+    summary, _ = fly(tmp_path, profile, "helix", lockstep)
+    assert summary["pattern"]["rmse_m"] <= HELIX_RMSE_M[profile, lockstep]
+    if lockstep:
+        assert summary["real_time_factor"] > 1.0  # lockstep runs faster than real time
 
 
 def test_tlog_holds_both_directions(tmp_path):
