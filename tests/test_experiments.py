@@ -39,9 +39,9 @@ def test_raw_step_mpc_keeps_the_limits_the_lqr_breaks():
     assert lqr["max_tilt_deg"] > 45.0 and lqr["motor_saturation_ticks"] > 0
 
 
-def test_helix_tracks_within_a_centimetre():
+def test_helix_tracks_within_a_millimetre():
     _, m = _run("helix", "mpc")
-    assert m["rmse_m"] <= 0.01
+    assert m["rmse_m"] <= 0.0012  # measured 0.40 mm
 
 
 def test_wind_offset_is_removed_by_the_force_estimate():
@@ -54,7 +54,7 @@ def test_wind_offset_is_removed_by_the_force_estimate():
 
 def test_model_mismatch_stays_stable():
     _, m = _run("mismatch", "mpc_helix")
-    assert m["rmse_m"] <= 0.02
+    assert m["rmse_m"] <= 0.0015  # measured 0.47 mm
 
 
 def test_seeded_runs_reproduce():

@@ -76,7 +76,7 @@ def test_step_over_mavlink(tmp_path, profile, lockstep):
     summary, metrics = fly(tmp_path, profile, "step", lockstep)
     # lockstep is deterministic; real time shares two cores with whatever else runs, so a
     # late tick now and then is allowed for
-    rise_s, settle_s, overshoot_pct = (0.7, 1.3, 2.0) if lockstep else (0.8, 2.5, 5.0)
+    rise_s, settle_s, overshoot_pct = (0.7, 1.3, 2.0) if lockstep else (0.8, 2.5, 3.0)
     for axis, step in summary["step"].items():
         assert step["rise_s"] <= rise_s, axis
         assert step["settle_s"] <= settle_s, axis
@@ -98,11 +98,14 @@ def test_step_with_attitude_setpoints_through_the_px4_loops(tmp_path):
 
 
 # helix RMSE bounds (m) by profile and lockstep; real time shares two cores with what else runs
+# measured here: lockstep 0.35 mm (generic), 0.73 mm (px4); real time 0.37 / 0.68 mm.  Lockstep
+# is deterministic: 3x.  Real time shares two cores with whatever else runs, and one late tick
+# adds about half a millimetre: 5x.
 HELIX_RMSE_M = {
-    ("generic", True): 0.005,
-    ("px4", True): 0.01,
-    ("generic", False): 0.03,
-    ("px4", False): 0.06,
+    ("generic", True): 0.0011,
+    ("px4", True): 0.0022,
+    ("generic", False): 0.0019,
+    ("px4", False): 0.0034,
 }
 
 
