@@ -153,7 +153,7 @@ class CommandHandler:
         wanted, force = cmd.params[0], cmd.params[1]
         sim = self.sim
         if wanted == 1.0:
-            return Reply(*sim.commander.arm(sim.time_s))
+            return Reply(*sim.commander.arm(sim.time_s, force == FORCE_MAGIC))
         if wanted == 0.0:
             return Reply(
                 *sim.commander.disarm(sim.time_s, sim.plant.on_ground, force == FORCE_MAGIC)

@@ -1,7 +1,8 @@
-"""The SITL's commander: arming, flight modes, the setpoint-stream failsafe and landing detection.
+"""The SITL's commander: readiness, arming, flight modes, the setpoint-stream failsafe, landing.
 
 Pure logic on simulated time, as PX4's commander: it decides who flies (`Mode`) and whether the
-rotors may turn (`armed`); the Simulator does the flying. Every decision a pilot should see
+rotors may turn (`armed`, only once `ready`: `--ready-delay-s` stands for PX4's estimator
+settling); the Simulator does the flying. Every decision a pilot should see
 is queued in `messages` as (MAV_SEVERITY, text) for STATUSTEXT.
 """
 
@@ -31,12 +32,14 @@ class Commander:
         self.profile = profile
         self.config = config
         self.armed = False
+        self.ready = config.ready_delay_s <= 0  # arming allowed (PX4: preflight checks pass)
         self.mode = Mode.IDLE
         self.mode_since_s = 0.0
         self.mode_changes = 0  # bumped on every transition, so the flyer can re-target
         self.failsafe = False  # in HOLD/LAND because the stream was lost
         self.resumable = False  # generic: a returning stream may take over this HOLD/LAND
         self.takeoff_z_ned_m = 0.0
+        self.land_detected = False  # in LAND: on the ground for --land-detect-s
         self.messages: list[tuple[int, str]] = []
         self._last_setpoint_s: float | None = None
         self._stream_start_s = 0.0
@@ -80,9 +83,12 @@ class Commander:
 
     # --- commands ----------------------------------------------------------------------------
 
-    def arm(self, t_s: float) -> tuple[int, str | None]:
+    def arm(self, t_s: float, force: bool = False) -> tuple[int, str | None]:
+        """Arm; before readiness only with force (as PX4: force skips the preflight checks)."""
         if self.armed:
             return ACCEPTED, None
+        if not self.ready and not force:
+            return TEMPORARILY_REJECTED, "Arming denied: Resolve system health failures first"
         self.armed = True
         self.failsafe = self.resumable = False
         self._idle_since_s = t_s
@@ -95,7 +101,7 @@ class Commander:
         if not self.armed:
             return ACCEPTED, None
         if not on_ground and not force:
-            return DENIED, "Disarming denied: not landed"
+            return self.profile.disarm_in_air_result, "Disarming denied: not landed"
         self._disarm(t_s, "Disarmed" if on_ground else "Disarmed in flight (forced)")
         return ACCEPTED, None
 
@@ -139,6 +145,9 @@ class Commander:
 
     def update(self, t_s: float, on_ground: bool, z_ned_m: float) -> None:
         """Advance the mode logic to t_s given the vehicle's ground contact and altitude."""
+        if not self.ready and t_s >= self.config.ready_delay_s:
+            self.ready = True
+            self._say(INFO, "Ready to arm")
         if on_ground:
             if self._ground_since_s is None:
                 self._ground_since_s = t_s
@@ -169,7 +178,8 @@ class Commander:
                 self._say(CRITICAL, "Failsafe: landing")
         elif mode == Mode.LAND:
             landed_s = 0.0 if self._ground_since_s is None else t_s - self._ground_since_s
-            if landed_s >= self.config.land_detect_s:
+            self.land_detected = landed_s >= self.config.land_detect_s
+            if landed_s >= self.config.land_detect_s + (self.profile.disarm_after_land_s or 0.0):
                 self._disarm(t_s, "Landed, disarmed")
         elif mode == Mode.TAKEOFF and z_ned_m <= self.takeoff_z_ned_m + TAKEOFF_REACHED_M:
             self._enter(Mode.HOLD, t_s)
@@ -178,7 +188,7 @@ class Commander:
     @property
     def system_status(self) -> int:
         if not self.armed:
-            return mavlink2.MAV_STATE_STANDBY
+            return mavlink2.MAV_STATE_STANDBY if self.ready else mavlink2.MAV_STATE_UNINIT
         return mavlink2.MAV_STATE_CRITICAL if self.failsafe else mavlink2.MAV_STATE_ACTIVE
 
     # --- internals ---------------------------------------------------------------------------
@@ -186,6 +196,7 @@ class Commander:
     def _enter(self, mode: Mode, t_s: float) -> None:
         self.mode = mode
         self.mode_since_s = t_s
+        self.land_detected = False
         self.mode_changes += 1
         if mode == Mode.IDLE:
             self._idle_since_s = t_s

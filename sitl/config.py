@@ -73,6 +73,7 @@ class SitlConfig:
     land_detect_s: float = _opt(1.0, "time on the ground before a landing disarms")
     takeoff_altitude_m: float = _opt(2.5, "MAV_CMD_NAV_TAKEOFF altitude when param7 is NaN")
     disarm_preflight_s: float = _opt(10.0, "auto-disarm when armed idle on the ground this long")
+    ready_delay_s: float = _opt(0.0, "simulated s before arming is allowed (PX4 SITL: ~26-33)")
     home_lat_deg: float = _opt(47.397742, "latitude of the NED origin")
     home_lon_deg: float = _opt(8.545594, "longitude of the NED origin")
     home_alt_m: float = _opt(488.0, "altitude (AMSL) of the NED origin")
@@ -108,7 +109,8 @@ class SitlConfig:
             _check(name, getattr(self, name), lambda v: v > 0, "> 0")
         for name in ("attitude_rate_hz", "position_rate_hz", "global_position_rate_hz"):
             _check(name, getattr(self, name), lambda v: v >= 0, ">= 0 (0 disables)")
-        _check("hold_before_land_s", self.hold_before_land_s, lambda v: v >= 0, ">= 0")
+        for name in ("hold_before_land_s", "ready_delay_s"):
+            _check(name, getattr(self, name), lambda v: v >= 0, ">= 0")
         _check("start_yaw_deg", self.start_yaw_deg, lambda v: True, "finite")
         _check("home_lat_deg", self.home_lat_deg, lambda v: -90 < v < 90, "in (-90, 90)")
         _check("home_lon_deg", self.home_lon_deg, lambda v: -180 <= v <= 180, "in [-180, 180]")

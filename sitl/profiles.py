@@ -57,6 +57,15 @@ class Profile:
     requested_custom_mode: Callable[[float, float], int]  # DO_SET_MODE param2, param3 ->
     set_mode_params: Callable[[int], tuple[float, float]]  # SET_MODE custom_mode -> param2, 3
     takeoff_param7_amsl: bool  # NAV_TAKEOFF param7: AMSL (PX4) or above home (as ArduPilot)
+    disarm_in_air_result: int  # MAV_RESULT of a disarm in the air without the force value
+    disarm_after_land_s: float | None  # px4: LAND reports LANDING until its land detection
+    # (`--land-detect-s` on the ground), then ON_GROUND, and disarms this long after
+    # (COM_DISARM_LAND); None: ON_GROUND at touchdown, disarmed at land detection
+    reports_prearm_check: bool  # SYS_STATUS health has MAV_SYS_STATUS_PREARM_CHECK when ready
+    offboard_rates_hz: dict[int, float] | None  # unasked streams of the offboard link (None:
+    # the configured rates, as on the gcs link); any other stream starts off
+    held_until_ready: tuple[int, ...]  # not sent at all before readiness (PX4: no attitude
+    # estimate before EKF2 fuses GPS), whatever their rate
 
     def custom_mode(self, mode: Mode) -> int:
         return self.custom_modes[mode]
@@ -91,7 +100,30 @@ GENERIC = Profile(
     requested_custom_mode=lambda param2, _param3: int(param2),
     set_mode_params=lambda custom_mode: (float(custom_mode), 0.0),
     takeoff_param7_amsl=False,  # MAVSDK sends the height above home to non-PX4 autopilots
+    disarm_in_air_result=mavlink2.MAV_RESULT_DENIED,
+    disarm_after_land_s=None,
+    reports_prearm_check=False,
+    offboard_rates_hz=None,
+    held_until_ready=(),
 )
+
+# What PX4 1.15 SITL's offboard link (MAVLink mode "onboard") streams unasked, rounded from the
+# rates measured there (docs/PROTOCOL.md); the rest only on request.
+PX4_ONBOARD_RATES_HZ = {
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE: 100.0,  # these three only once the estimator is up
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
+    mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 50.0,
+    mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU: 50.0,
+    mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
+    mavlink2.MAVLINK_MSG_ID_ODOMETRY: 30.0,
+    mavlink2.MAVLINK_MSG_ID_ALTITUDE: 10.0,
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE_TARGET: 10.0,
+    mavlink2.MAVLINK_MSG_ID_VFR_HUD: 10.0,
+    mavlink2.MAVLINK_MSG_ID_TIMESYNC: 10.0,
+    mavlink2.MAVLINK_MSG_ID_SYS_STATUS: 5.0,
+    mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
+    mavlink2.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+}
 
 PX4 = Profile(
     name="px4",
@@ -117,6 +149,15 @@ PX4 = Profile(
     requested_custom_mode=px4_requested_mode,
     set_mode_params=px4_mode_params,
     takeoff_param7_amsl=True,
+    disarm_in_air_result=mavlink2.MAV_RESULT_TEMPORARILY_REJECTED,
+    disarm_after_land_s=2.0,  # COM_DISARM_LAND
+    reports_prearm_check=True,
+    offboard_rates_hz=PX4_ONBOARD_RATES_HZ,
+    held_until_ready=(
+        mavlink2.MAVLINK_MSG_ID_ATTITUDE,
+        mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+        mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    ),
 )
 
 PROFILES = {p.name: p for p in (GENERIC, PX4)}

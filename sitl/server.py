@@ -112,7 +112,6 @@ class SitlServer:
             ("offboard", c.offboard, c.offboard_source_port),
             ("gcs", c.gcs, c.gcs_source_port),
         )
-        rates = default_rates_hz(c)
         opened = []  # logged once all are open: a failing link must be the only output
         try:
             for link_id, (name, url, source_port) in enumerate(specs):
@@ -137,6 +136,7 @@ class SitlServer:
                     raise LinkError(f"{name} link: {exc}") from None
                 link.on_message(functools.partial(self.inbox.dispatch, name))
                 self.links[name] = link
+                rates = default_rates_hz(c, self.profile, name)
                 self.schedules[name] = Schedule(rates, c.physics_rate_hz)
                 signed = ", signed" if link.signing else ""
                 opened.append(f"{name} link {url} (local {link.local_address}{signed})")
@@ -298,6 +298,8 @@ class SitlServer:
 
     def _send(self, links, msg_id: int) -> None:
         """Build and send one telemetry message; a failure to pack is counted, not raised."""
+        if not self.messages.available(msg_id):
+            return
         try:
             msg = self.messages.message(msg_id)
             for link in links:
@@ -417,6 +419,7 @@ class SitlServer:
             "armed": commander.armed,
             "mode": self.profile.mode_names[commander.mode],
             "failsafe": commander.failsafe,
+            "ready": commander.ready,
             "system_status": commander.system_status,
             "signing": self.signing,
             **self.counters.as_dict(),

@@ -147,11 +147,26 @@ class Simulator:
         force = rotation_body_to_ned(x[3], x[4], x[5]).T @ (accel_ned - (0.0, 0.0, GRAVITY_MPS2))
         return float(force[0]), float(force[1]), float(force[2])
 
+    def attitude_target(self) -> AttitudeSetpoint | None:
+        """What the attitude loops track now (ATTITUDE_TARGET); None while they track nothing."""
+        if not self.commander.armed:
+            return None
+        if self.commander.mode == Mode.EXTERNAL:
+            return self._attitude_sp
+        if self._own_setpoint is None:
+            return None
+        q_sp, thrust_n = self._own_setpoint
+        thrust = float(self.mixer.normalize(np.array([thrust_n, 0.0, 0.0, 0.0]))[3])
+        return AttitudeSetpoint(tuple(q_sp), (0.0, 0.0, 0.0), thrust, self.time_boot_ms)
+
     @property
     def landed_state(self) -> int:
         mode = self.commander.mode if self.commander.armed else Mode.IDLE
         if mode == Mode.TAKEOFF:
             return mavlink2.MAV_LANDED_STATE_TAKEOFF
+        detector = self.profile.disarm_after_land_s is not None  # px4: ON_GROUND once detected
+        if mode == Mode.LAND and detector and not self.commander.land_detected:
+            return mavlink2.MAV_LANDED_STATE_LANDING
         if self.plant.on_ground:
             return mavlink2.MAV_LANDED_STATE_ON_GROUND
         if mode == Mode.LAND:

@@ -1,8 +1,9 @@
 """What the SITL vehicle sends: message builders, per-link stream schedules, STATUSTEXT chunks.
 
-Samples (attitude, position, IMU) are scheduled on simulated time in physics steps, so their
-time_boot_ms are exact multiples of the interval; status messages (HEARTBEAT, SYS_STATUS,
-EXTENDED_SYS_STATE) run on the wall clock so discovery works whatever simulated time does.
+Samples (attitude, position, odometry, IMU, ...) are scheduled on simulated time in physics
+steps, so their time stamps are exact multiples of the interval; status messages (HEARTBEAT,
+SYS_STATUS, EXTENDED_SYS_STATE, HOME_POSITION, TIMESYNC) run on the wall clock so discovery
+works whatever simulated time does.
 """
 
 from __future__ import annotations
@@ -35,10 +36,20 @@ HIGHRES_IMU = mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU
 EXTENDED_SYS_STATE = mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 HOME_POSITION = mavlink2.MAVLINK_MSG_ID_HOME_POSITION
 AUTOPILOT_VERSION = mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+ODOMETRY = mavlink2.MAVLINK_MSG_ID_ODOMETRY
+ALTITUDE = mavlink2.MAVLINK_MSG_ID_ALTITUDE
+VFR_HUD = mavlink2.MAVLINK_MSG_ID_VFR_HUD
+ATTITUDE_TARGET = mavlink2.MAVLINK_MSG_ID_ATTITUDE_TARGET
+TIMESYNC = mavlink2.MAVLINK_MSG_ID_TIMESYNC
+HIL_STATE_QUATERNION = mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
 
 TICK_MESSAGES = (ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED)  # every lockstep tick
 WALL = "wall"
 SIM = "sim"
+WALL_STREAMS = (HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE, HOME_POSITION, TIMESYNC)
+MILLI_G = 1000.0 / 9.80665  # HIL_STATE_QUATERNION accelerations are in mG
+# ODOMETRY covariance: the diagonal of a 6x6 symmetric matrix in its 21-value upper triangle
+_DIAGONAL = (0, 6, 11, 15, 18, 20)
 
 _SENSORS = (
     mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO
@@ -57,19 +68,34 @@ _SENSORS = (
 )
 
 
-def default_rates_hz(config: SitlConfig) -> dict[int, tuple[float, str]]:
-    """Every stream the vehicle can send: default rate (0: off until requested) and clock."""
-    return {
-        HEARTBEAT: (1.0, WALL),
-        SYS_STATUS: (1.0, WALL),
-        EXTENDED_SYS_STATE: (1.0, WALL),
-        ATTITUDE: (config.attitude_rate_hz, SIM),
-        ATTITUDE_QUATERNION: (config.attitude_rate_hz, SIM),
-        LOCAL_POSITION_NED: (config.position_rate_hz, SIM),
-        GLOBAL_POSITION_INT: (config.global_position_rate_hz, SIM),
-        HIGHRES_IMU: (0.0, SIM),
-        HOME_POSITION: (0.0, WALL),
+def default_rates_hz(
+    config: SitlConfig, profile: Profile, link: str
+) -> dict[int, tuple[float, str]]:
+    """Every stream link can send: default rate (0: off until requested) and clock.
+
+    The offboard link of a profile with its own table (px4: what PX4's "onboard" mode streams)
+    starts with that table; every other link with the configured rates.
+    """
+    rates = {
+        HEARTBEAT: 1.0,
+        SYS_STATUS: 1.0,
+        EXTENDED_SYS_STATE: 1.0,
+        ATTITUDE: config.attitude_rate_hz,
+        ATTITUDE_QUATERNION: config.attitude_rate_hz,
+        LOCAL_POSITION_NED: config.position_rate_hz,
+        GLOBAL_POSITION_INT: config.global_position_rate_hz,
+        HIGHRES_IMU: 0.0,
+        HOME_POSITION: 0.0,
+        ODOMETRY: 0.0,
+        ALTITUDE: 0.0,
+        VFR_HUD: 0.0,
+        ATTITUDE_TARGET: 0.0,
+        TIMESYNC: 0.0,
+        HIL_STATE_QUATERNION: 0.0,
     }
+    if link == "offboard" and profile.offboard_rates_hz is not None:
+        rates = dict.fromkeys(rates, 0.0) | profile.offboard_rates_hz
+    return {msg_id: (hz, WALL if msg_id in WALL_STREAMS else SIM) for msg_id, hz in rates.items()}
 
 
 @dataclass
@@ -176,7 +202,17 @@ class VehicleMessages:
             HIGHRES_IMU: self.highres_imu,
             HOME_POSITION: self.home_position,
             AUTOPILOT_VERSION: self.autopilot_version,
+            ODOMETRY: self.odometry,
+            ALTITUDE: self.altitude,
+            VFR_HUD: self.vfr_hud,
+            ATTITUDE_TARGET: self.attitude_target,
+            TIMESYNC: self.timesync,
+            HIL_STATE_QUATERNION: self.hil_state_quaternion,
         }
+
+    def available(self, msg_id: int) -> bool:
+        """False for what the profile holds back until the vehicle is ready (its estimate)."""
+        return self.sim.commander.ready or msg_id not in self.profile.held_until_ready
 
     def can_build(self, msg_id: int) -> bool:
         return msg_id in self._builders
@@ -199,13 +235,16 @@ class VehicleMessages:
         )
 
     def sys_status(self) -> MAVLink_message:
+        health = _SENSORS
+        if self.profile.reports_prearm_check and self.sim.commander.ready:
+            health |= mavlink2.MAV_SYS_STATUS_PREARM_CHECK  # in health only, as PX4
         charge = max(0.0, 1.0 - self.sim.armed_time_s / BATTERY_ENDURANCE_S)
         volts = BATTERY_CELLS * (3.5 + 0.7 * charge)
         amps = BATTERY_CURRENT_A[self.sim.commander.armed]
         return mavlink2.MAVLink_sys_status_message(
             _SENSORS,
             _SENSORS,
-            _SENSORS,
+            health,
             min(1000, round(self.cpu_share * 1000)),
             round(volts * 1000),
             round(amps * 100),
@@ -269,6 +308,107 @@ class VehicleMessages:
         updated = 0b111111  # x/y/z acc, x/y/z gyro
         return mavlink2.MAVLink_highres_imu_message(
             s.time_usec, ax, ay, az, x[9], x[10], x[11], 0, 0, 0, 0, 0, 0, 0, updated, 0
+        )
+
+    def odometry(self) -> MAVLink_message:
+        """As PX4 sends it: frame and child frame LOCAL_NED (velocity NED), body rates."""
+        s = self.sim.sample()
+        x = s.state
+        sigmas = self.sim.noise.sigmas  # the 12-state's order: position, attitude, velocity, rates
+        pose_covariance = [math.nan] * 21  # as PX4: variances only, NaN off the diagonal
+        velocity_covariance = [math.nan] * 21
+        for k, index in enumerate(_DIAGONAL):
+            pose_covariance[index] = float(sigmas[k]) ** 2
+            velocity_covariance[index] = float(sigmas[6 + k]) ** 2
+        local_ned = mavlink2.MAV_FRAME_LOCAL_NED
+        return mavlink2.MAVLink_odometry_message(
+            s.time_usec,
+            local_ned,
+            local_ned,
+            x[0],
+            x[1],
+            x[2],
+            quaternion_from_euler(x[3], x[4], x[5]),
+            x[6],
+            x[7],
+            x[8],
+            x[9],
+            x[10],
+            x[11],
+            pose_covariance,
+            velocity_covariance,
+            0,
+            mavlink2.MAV_ESTIMATOR_TYPE_AUTOPILOT,
+            0,
+        )
+
+    def altitude(self) -> MAVLink_message:
+        """Flat ground at the origin's height: local, relative and terrain heights are all -z."""
+        s = self.sim.sample()
+        height = -s.state[2]
+        amsl = self.config.home_alt_m + height
+        return mavlink2.MAVLink_altitude_message(
+            s.time_usec, amsl, amsl, height, height, height, height
+        )
+
+    def vfr_hud(self) -> MAVLink_message:
+        """Ground speed (as airspeed too: no airspeed sensor), heading, collective throttle."""
+        s = self.sim.sample()
+        x = s.state
+        throttle = self.sim.mixer.normalize(self.sim.plant.wrench())[3]
+        speed = math.hypot(x[6], x[7])
+        heading_deg = round(math.degrees(x[5])) % 360
+        amsl = self.config.home_alt_m - x[2]
+        return mavlink2.MAVLink_vfr_hud_message(
+            speed, speed, heading_deg, round(100 * throttle), amsl, -x[8]
+        )
+
+    def attitude_target(self) -> MAVLink_message:
+        """What the attitude loops track (level with no thrust while they track nothing)."""
+        target = self.sim.attitude_target()
+        s = self.sim.sample()
+        if target is None:
+            return mavlink2.MAVLink_attitude_target_message(
+                s.time_boot_ms, 0b111, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.0
+            )
+        if target.q is None:
+            ignore_attitude = mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+            return mavlink2.MAVLink_attitude_target_message(
+                s.time_boot_ms,
+                ignore_attitude,
+                [1.0, 0.0, 0.0, 0.0],
+                *target.rates_radps,
+                target.thrust,
+            )
+        return mavlink2.MAVLink_attitude_target_message(
+            s.time_boot_ms, 0b111, list(target.q), 0.0, 0.0, 0.0, target.thrust
+        )
+
+    def timesync(self) -> MAVLink_message:
+        """A TIMESYNC request (tc1 0) stamped with the vehicle's clock, as PX4 sends them."""
+        return mavlink2.MAVLink_timesync_message(0, round(self.sim.time_s * 1e9))
+
+    def hil_state_quaternion(self) -> MAVLink_message:
+        """Ground truth, as PX4 SIH sends it on request: the noise-free state."""
+        x = self.sim.plant.x
+        c = self.config
+        home = (c.home_lat_deg, c.home_lon_deg, c.home_alt_m)
+        lat, lon, alt = ned_to_global(x[0], x[1], x[2], *home)
+        accel = (_int16(a * MILLI_G) for a in self.sim.specific_force_frd())
+        speed_cmps = _int16(100 * math.hypot(x[6], x[7], x[8]))
+        return mavlink2.MAVLink_hil_state_quaternion_message(
+            self.sim.sample().time_usec,
+            quaternion_from_euler(x[3], x[4], x[5]),
+            x[9],
+            x[10],
+            x[11],
+            round(lat * 1e7),
+            round(lon * 1e7),
+            round(alt * 1000),
+            *(_int16(v * 100) for v in (x[6], x[7], x[8])),
+            speed_cmps,
+            speed_cmps,
+            *accel,
         )
 
     def home_position(self) -> MAVLink_message:
