@@ -39,7 +39,7 @@ class Commander:
         self.failsafe = False  # in HOLD/LAND because the stream was lost
         self.resumable = False  # generic: a returning stream may take over this HOLD/LAND
         self.takeoff_z_ned_m = 0.0
-        self.land_detected = False  # in LAND: on the ground for --land-detect-s
+        self.land_detected = False  # read in LAND only: on the ground for --land-detect-s
         self.messages: list[tuple[int, str]] = []
         self._last_setpoint_s: float | None = None
         self._stream_start_s = 0.0
@@ -196,7 +196,6 @@ class Commander:
     def _enter(self, mode: Mode, t_s: float) -> None:
         self.mode = mode
         self.mode_since_s = t_s
-        self.land_detected = False
         self.mode_changes += 1
         if mode == Mode.IDLE:
             self._idle_since_s = t_s
