@@ -87,15 +87,23 @@ def check_unasked_streams(rates: dict[str, float], ready: bool, duration_s: floa
 
 def check_odometry_frames(client: Client, system: int) -> None:
     """ODOMETRY as PX4 sends it: LOCAL_NED frame and child frame, its estimate, LPOS's position."""
+    since = client.mark()
     odometry = client.wait("ODOMETRY", lambda m: m.get_srcSystem() == system, timeout=3)
     assert odometry.frame_id == mavlink2.MAV_FRAME_LOCAL_NED
     assert odometry.child_frame_id == mavlink2.MAV_FRAME_LOCAL_NED
     assert odometry.estimator_type == mavlink2.MAV_ESTIMATOR_TYPE_AUTOPILOT
     assert math.isclose(sum(c * c for c in odometry.q), 1.0, abs_tol=1e-4)
-    position = client.wait("LOCAL_POSITION_NED", lambda m: m.get_srcSystem() == system, timeout=3)
-    # at rest on the ground both are the one estimate (PX4's drifts, within 0.1 m per 0.1 s)
+    # both are the one estimate: the LOCAL_POSITION_NED stamped as this ODOMETRY (PX4's drifts
+    # before it uses GPS, so messages of other times differ by centimetres a tenth of a second)
+    stamp_ms = odometry.time_usec // 1000
+    position = client.wait(
+        "LOCAL_POSITION_NED",
+        lambda m: m.get_srcSystem() == system and abs(m.time_boot_ms - stamp_ms) <= 1,
+        timeout=3,
+        since=since,
+    )
     for axis in "xyz":
-        assert abs(getattr(odometry, axis) - getattr(position, axis)) < 0.1, axis
+        assert abs(getattr(odometry, axis) - getattr(position, axis)) < 0.01, axis
 
 
 def check_arming_refused_before_ready(client: Client, system: int) -> None:
