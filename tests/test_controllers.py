@@ -7,21 +7,41 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mavquad.control.common import Weights
+from mavquad.control.common import Weights, model_reference
 from mavquad.control.lqr import LQRController
-from mavquad.control.mpc import MPCController
+from mavquad.control.mpc import ROTOR_LIMITS_MISSED, ROTOR_TOLERANCE_N, MPCController
 from mavquad.core.linear import discrete_model
+from mavquad.core.mixer import Mixer
 from mavquad.core.vehicle import load_vehicle
 from mavquad.planning.flatness import flat_reference
 from mavquad.planning.trajectories import Hover, SmoothMove
 
 VEHICLE = load_vehicle()
 MODEL = discrete_model(VEHICLE, 0.01)
+MIXER = Mixer.for_vehicle(VEHICLE)
 TILT = math.radians(45)
+# Tests that check the QP's answer give it time: they test the plan, not this machine's speed
+UNHURRIED_S = 1.0
+
+
+def _mpc(tilt_max_rad=TILT, **kwargs):
+    return MPCController(
+        VEHICLE,
+        MODEL,
+        horizon=20,
+        tilt_max_rad=tilt_max_rad,
+        solve_time_limit_s=UNHURRIED_S,
+        **kwargs,
+    )
 
 
 def _hover_window(length, position=(0.0, 0.0, -2.0)):
     ref = flat_reference(VEHICLE, Hover(position), np.arange(length) * 0.01)
+    return ref.state, ref.wrench, ref.wrench_rate
+
+
+def _move_window(start, target, length=21):
+    ref = flat_reference(VEHICLE, SmoothMove(start, target, 1.0), np.arange(length) * 0.01)
     return ref.state, ref.wrench, ref.wrench_rate
 
 
@@ -33,8 +53,42 @@ def _state(offset):
     return x
 
 
+def _position_offset(dy_m):
+    offset = np.zeros(12)
+    offset[1] = dy_m
+    return offset
+
+
+def _infeasible_move(position_offset, target):
+    """(x, window) for a move to `target` in 1 s from hover at `position_offset` off (0, 0, -2)."""
+    offset = np.zeros(12)
+    offset[:3] = position_offset
+    x = _state(offset)
+    return x, _move_window(x[:3], np.array(target))
+
+
+def _rotor_excess_n(wrench):
+    """How far outside [f_min, f_max] the rotor thrusts of an unclipped wrench lie (0: inside)."""
+    thrusts = np.linalg.solve(MIXER.matrix, wrench)
+    return max(0.0, np.max(thrusts - MIXER.thrust_max_n), np.max(MIXER.thrust_min_n - thrusts))
+
+
+def _plan_tilt_rad(out):
+    """The largest tilt over the QP's planned states (roll² + pitch² bounds the true tilt)."""
+    plan = out.info["planned_states"]
+    return float(np.max(np.hypot(plan[:, 3], plan[:, 4])))
+
+
+def _lqr_wrench(x, window):
+    """The LQR law's wrench before any clipping."""
+    x_ref, u_ref = model_reference(MODEL, VEHICLE.motor_time_constant_s, *window)
+    return LQRController(VEHICLE, MODEL).law(x, x_ref[0], u_ref[0])
+
+
 def test_mpc_equals_lqr_when_no_constraint_is_active():
-    mpc = MPCController(VEHICLE, MODEL, horizon=30, eps=1e-7, max_iter=20000)
+    mpc = MPCController(
+        VEHICLE, MODEL, horizon=30, eps=1e-7, max_iter=20000, solve_time_limit_s=UNHURRIED_S
+    )
     lqr = LQRController(VEHICLE, MODEL)
     offset = np.zeros(12)
     offset[:3] = 0.05, -0.03, 0.02
@@ -43,59 +97,113 @@ def test_mpc_equals_lqr_when_no_constraint_is_active():
     window = _hover_window(31)
     mpc_out, lqr_out = mpc.command(x, *window), lqr.command(x, *window)
     assert not mpc_out.fallback and not mpc_out.saturated
+    assert mpc_out.info["active_constraints"] == ()
     np.testing.assert_allclose(mpc_out.wrench, lqr_out.wrench, rtol=1e-3, atol=1e-4)
     np.testing.assert_allclose(mpc_out.predicted_state, lqr_out.predicted_state, atol=1e-5)
 
 
-def test_mpc_differs_from_lqr_when_the_tilt_limit_binds():
-    """A 3 m error: the LQR tilts past the limit, the MPC plans within it."""
-    mpc = MPCController(VEHICLE, MODEL, horizon=20)
-    lqr = LQRController(VEHICLE, MODEL)
-    offset = np.zeros(12)
-    offset[1] = 3.0
-    x = _state(offset)
-    window = _hover_window(21)
-    mpc_out = mpc.command(x, *window)
-    assert not mpc_out.fallback
-    assert not np.allclose(mpc_out.wrench, lqr.command(x, *window).wrench, rtol=1e-2)
+def test_mpc_plans_within_the_rotor_limits_that_the_lqr_law_exceeds():
+    """A 3 m error: the LQR law asks 12 N past a rotor's limit; the QP plans on the limit."""
+    x, window = _state(_position_offset(3.0)), _hover_window(21)
+    assert _rotor_excess_n(_lqr_wrench(x, window)) > 5.0
+    out = _mpc().command(x, *window)
+    assert out.info["status"] == "solved" and not out.fallback
+    assert _rotor_excess_n(out.info["planned_wrench"]) <= ROTOR_TOLERANCE_N
+    assert "rotors" in out.info["active_constraints"]
 
 
-INSIDE_TILT = np.array([1, 1, 1, 0.5, 0.5, 1, 1, 1, 1, 0.2, 0.2, 1.0])
+def test_mpc_plan_holds_a_tilt_that_the_unlimited_plan_exceeds():
+    """A 2 m error: with the limit at 89° the plan leans to 73°; with 45° it stays within."""
+    x, window = _state(_position_offset(2.0)), _hover_window(21)
+    unlimited = _mpc(tilt_max_rad=math.radians(89)).command(x, *window)
+    assert _plan_tilt_rad(unlimited) > TILT + 0.2
+    limited = _mpc().command(x, *window)
+    assert not limited.fallback and "tilt" in limited.info["active_constraints"]
+    assert _plan_tilt_rad(limited) <= TILT + 1e-3
+
+
+level_starts = st.tuples(
+    st.lists(st.floats(-2.0, 2.0), min_size=3, max_size=3),
+    st.lists(st.floats(-2.0, 2.0), min_size=3, max_size=3),
+).map(lambda pv: np.concatenate([pv[0], np.zeros(3), pv[1], np.zeros(3)]))
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(offset=level_starts)
+def test_mpc_plan_stays_within_the_tilt_limit(offset):
+    """Level and still, up to 2 m and 2 m/s off per axis: the whole plan stays within 45°."""
+    out = _mpc().command(_state(offset), *_hover_window(21))
+    assert not out.fallback, out.info["status"]
+    assert _plan_tilt_rad(out) <= TILT + 1e-3
+
+
 state_offsets = st.lists(st.floats(-1.0, 1.0), min_size=12, max_size=12).map(
     lambda v: np.array(v) * np.array([2, 2, 1, 0.3, 0.3, 1, 2, 2, 1, 1, 1, 1])
 )
+# Moves over 1 s (smooth: the peak acceleration is 5.8 m/s² per metre): at most 1 m down keeps
+# the flat reference's thrust above zero; 1-3 m down asks to fall faster than gravity
+flyable_moves = st.tuples(st.floats(-3, 3), st.floats(-3, 3), st.floats(-3, 1))
+unflyable_moves = st.tuples(st.floats(-3, 3), st.floats(-3, 3), st.floats(1.5, 3))
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(offset=state_offsets, target=st.tuples(*[st.floats(-3, 3)] * 3), yaw=st.floats(-3, 3))
-def test_mpc_commands_respect_rotor_limits(offset, target, yaw):
-    """Whatever the state and the move ahead, the QP's command fits every rotor's limits."""
-    mpc = MPCController(VEHICLE, MODEL, horizon=20, tilt_max_rad=TILT)
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(offset=state_offsets, move=flyable_moves)
+def test_mpc_commands_respect_rotor_limits(offset, move):
+    """Whatever the state and the move ahead, the QP solves and its planned first command,
+    before the mixer clips it, fits every rotor's limits to 1e-3 N (the LQR law's does not,
+    in 299 of 300 such draws)."""
     x = _state(offset)
-    move = SmoothMove(x[:3], np.array(target), 1.0)
-    ref = flat_reference(VEHICLE, move, np.arange(21) * 0.01)
-    out = mpc.command(x, ref.state, ref.wrench, ref.wrench_rate)
-    mixer = mpc.mixer
-    thrusts = out.rotor_thrusts_n
-    assert np.all(thrusts >= mixer.thrust_min_n - 1e-6)
-    assert np.all(thrusts <= mixer.thrust_max_n + 1e-6)
-    if not out.fallback:
-        # the QP itself planned within limits, to OSQP's tolerance (out.wrench is rebuilt from
-        # the clipped thrusts, so the check is on the wrench the QP asked for)
-        planned = mixer.rotor_thrusts(out.info["planned_wrench"])
-        assert np.all(planned >= mixer.thrust_min_n - 0.05)
-        assert np.all(planned <= mixer.thrust_max_n + 0.05)
+    out = _mpc().command(x, *_move_window(x[:3], x[:3] + move))
+    assert not out.fallback, out.info["status"]
+    assert _rotor_excess_n(out.info["planned_wrench"]) <= ROTOR_TOLERANCE_N
 
 
-@settings(max_examples=40, deadline=None)
-@given(offset=state_offsets.map(lambda v: v * INSIDE_TILT))
-def test_mpc_predictions_stay_within_the_tilt_limit(offset):
-    """Starting inside the limit, the plan keeps the tilt inside it (soft rows, exact penalty)."""
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(offset=state_offsets, move=unflyable_moves)
+def test_mpc_solved_only_within_rotor_limits(offset, move):
+    """On a reference asking 10³ N·m, OSQP's relative tolerance is loose: a plan still past the
+    rotor limits after polishing and refinement is not called solved, and the LQR flies."""
+    x = _state(offset)
+    out = _mpc().command(x, *_move_window(x[:3], x[:3] + move))
+    if out.fallback:
+        assert out.info["status"] in (ROTOR_LIMITS_MISSED, "maximum iterations reached")
+    else:
+        assert _rotor_excess_n(out.info["planned_wrench"]) <= ROTOR_TOLERANCE_N
+
+
+def test_issue_case_solves_within_rotor_limits():
+    """Seed 15's draw: OSQP called it solved 0.065 N past the limits; polished, it is on them."""
+    x, window = _infeasible_move((1.5, 0.0, 0.0), (1.4921875, 0.0, 0.75))
+    out = _mpc().command(x, *window)
+    assert out.info["status"] == "solved"
+    assert _rotor_excess_n(out.info["planned_wrench"]) <= ROTOR_TOLERANCE_N
+
+
+def test_plan_past_the_rotor_limits_falls_back_to_lqr():
+    """A draw whose plan stays 0.1 N out after polishing and refinement: the LQR flies it."""
+    offset = np.zeros(12)
+    offset[10] = -0.5625
+    x = _state(offset)
+    window = _move_window(x[:3], np.array([-2.5859375, 0.0, 2.75]))
+    mpc = _mpc()
+    out = mpc.command(x, *window)
+    assert out.fallback and out.info["status"] == ROTOR_LIMITS_MISSED
+    assert mpc.fallback_count == 1 and mpc.timeout_count == 0
+    lqr = LQRController(VEHICLE, MODEL).command(x, *(w[:2] for w in window))
+    np.testing.assert_allclose(out.wrench, lqr.wrench)
+
+
+def test_slow_solve_falls_back_at_the_time_limit():
+    """Cold on an unflyable move OSQP needs ~1300 iterations (~40 ms); the default limit, 40 %
+    of the 10 ms tick, stops it and the LQR flies. (Its wall time is not asserted: on a shared
+    machine a descheduled solve is slow whatever the limit; iterations only shrink under load.)"""
+    x, window = _infeasible_move((1.5, 0.0, 0.0), (1.4921875, 0.0, 0.75))
     mpc = MPCController(VEHICLE, MODEL, horizon=20, tilt_max_rad=TILT)
-    out = mpc.command(_state(offset), *_hover_window(21))
-    assert not out.fallback
-    roll, pitch = out.predicted_state[3:5]
-    assert math.hypot(roll, pitch) <= TILT + 1e-3
+    assert mpc.solve_time_limit_s == pytest.approx(0.4 * MODEL.dt_s)
+    out = mpc.command(x, *window)
+    assert out.fallback and out.info["status"] == "run time limit reached"
+    assert mpc.timeout_count == mpc.fallback_count == 1
+    assert out.info["iterations"] < 1000
 
 
 def test_failed_solve_falls_back_to_saturated_lqr():
@@ -103,7 +211,8 @@ def test_failed_solve_falls_back_to_saturated_lqr():
     offset = np.zeros(12)
     offset[0] = 0.5
     out = mpc.command(_state(offset), *_hover_window(21))
-    assert out.fallback and mpc.fallback_count == 1
+    assert out.fallback and mpc.fallback_count == 1 and mpc.timeout_count == 0
+    assert out.info["status"] == "maximum iterations reached"
     lqr = LQRController(VEHICLE, MODEL).command(_state(offset), *_hover_window(2))
     np.testing.assert_allclose(out.wrench, lqr.wrench)
 
@@ -111,6 +220,11 @@ def test_failed_solve_falls_back_to_saturated_lqr():
 def test_horizon_must_be_positive():
     with pytest.raises(ValueError, match="horizon"):
         MPCController(VEHICLE, MODEL, horizon=0)
+
+
+def test_solve_time_limit_must_be_positive():
+    with pytest.raises(ValueError, match="time limit"):
+        MPCController(VEHICLE, MODEL, solve_time_limit_s=0.0)
 
 
 def test_weights_shape():

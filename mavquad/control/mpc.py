@@ -10,7 +10,9 @@ bounds:
          x_ref,k + e_k inside the tilt polygon and above the floor   for k = 1 … N (soft)
 
 With P from the Riccati equation the MPC equals the LQR wherever no constraint is active.
-A solve that fails or hits its iteration limit falls back to the saturated LQR for that tick.
+A solve that fails, hits its iteration or time limit, or plans a first command outside the rotor
+limits by more than ROTOR_TOLERANCE_N (after one refinement at a tighter tolerance, in the time
+left) falls back to the saturated LQR for that tick.
 """
 
 from __future__ import annotations
@@ -43,11 +45,28 @@ _TILT_NORMALS = np.array(
 )
 _TILT_INSCRIBED = math.cos(math.pi / _TILT_SIDES)
 # Tilt and floor are soft: a slack per stage with an exact (linear) and a quadratic penalty, so
-# the QP stays feasible when the state starts outside them (a gust) and returns inside.
-SLACK_LINEAR = 1e3
+# the QP stays feasible when the state starts outside them (a gust) and returns inside. The
+# penalty is exact only while it exceeds the constraint's multiplier, which grows with the error
+# through the terminal cost: 1e3 let a 2 m offset lean the last stages 2° past 45°; 1e4 holds the
+# plan to the limit up to about 5 m (tests/test_controllers.py checks 2 m per axis).
+SLACK_LINEAR = 1e4
+SLACK_QUADRATIC = 1e4
 # Warm-started ticks converge in a few iterations; OSQP's default test every 25 wastes ~20
 CHECK_TERMINATION_EVERY = 5
-SLACK_QUADRATIC = 1e4
+# OSQP stops when ‖Ax - z‖∞ ≤ eps_abs + eps_rel·max(‖Ax‖∞, ‖z‖∞): one large row (a reference
+# wrench of 10³ N·m on an infeasible move) loosens every row, rotor rows included, to 0.1 N.
+# Polishing (an active-set solve after ADMM) brings a solved plan onto its limits; where it
+# fails, ADMM goes on at a REFINE_FACTOR tighter tolerance; a first command still further out
+# than ROTOR_TOLERANCE_N is not trusted and the tick falls back.
+ROTOR_TOLERANCE_N = 1e-3
+REFINE_FACTOR = 1e-2
+ROTOR_LIMITS_MISSED = "solved outside rotor limits"
+# The solve's share of the control period by default: the tick also runs the estimator, the
+# reference window, this controller's Python around OSQP (which OSQP's clock does not see), the
+# LQR if it falls back, and the output; and in real time the MAVLink I/O and the scheduler's jitter.
+SOLVE_SHARE_OF_PERIOD = 0.4
+# A planned row this close to its bound (N, rad or m) counts as an active constraint.
+ACTIVE_MARGIN = 1e-3
 
 
 class MPCController:
@@ -65,9 +84,15 @@ class MPCController:
         floor_altitude_m: float = 0.0,
         eps: float = 1e-4,
         max_iter: int = 4000,
+        solve_time_limit_s: float | None = None,
     ):
+        """`solve_time_limit_s`: OSQP's time limit per tick; None: SOLVE_SHARE_OF_PERIOD of dt."""
         if horizon < 1:
             raise ValueError(f"MPC horizon must be >= 1, got {horizon}")
+        if solve_time_limit_s is None:
+            solve_time_limit_s = SOLVE_SHARE_OF_PERIOD * model.dt_s
+        if not solve_time_limit_s > 0:
+            raise ValueError(f"MPC solve time limit must be > 0 s, got {solve_time_limit_s}")
         self.vehicle = vehicle
         self.model = model
         self.horizon = horizon
@@ -76,12 +101,13 @@ class MPCController:
         self.lqr = LQRController(vehicle, model, weights)
         self.q = weights.q_matrix(model.nx)
         self.r = weights.r_matrix()
-        self.fallback_count = 0
+        self.fallback_count = self.timeout_count = 0
         self.eps, self.max_iter = eps, max_iter
+        self.solve_time_limit_s = solve_time_limit_s
         self._floor_z_ned = -floor_altitude_m
-        self._build(tilt_max_rad, eps, max_iter)
+        self._build(tilt_max_rad, eps, max_iter, solve_time_limit_s)
 
-    def _build(self, tilt_max_rad: float, eps: float, max_iter: int) -> None:
+    def _build(self, tilt_max_rad: float, eps: float, max_iter: int, time_limit_s: float) -> None:
         n, nx, nu = self.horizon, self.model.nx, 4
         a, b = self.model.a, self.model.b
         sides = len(_TILT_NORMALS)
@@ -161,13 +187,20 @@ class MPCController:
             self._upper,
             verbose=False,
             warm_starting=True,
-            polishing=False,
+            polishing=True,
             eps_abs=eps,
             eps_rel=eps,
             max_iter=max_iter,
             check_termination=CHECK_TERMINATION_EVERY,
         )
+        # OSQP counts the setup into the first solve's time: spend it here, on the trivial
+        # problem the zero bounds pose, before the limit applies
+        self._solver.solve(raise_error=False)
+        self._solver.update_settings(time_limit=time_limit_s)
         self._solved = osqp.SolverStatus.OSQP_SOLVED
+        self._timed_out = osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED
+        self._inequality_rows = slice(self.rotor_rows.start, self.floor_rows.stop)
+        self._inequalities = constraints[self._inequality_rows]
 
     def bounds(self, x, x_ref, u_ref) -> tuple[np.ndarray, np.ndarray]:
         """The QP's constraint bounds (l, u) for this tick: all that changes between ticks."""
@@ -183,36 +216,90 @@ class MPCController:
         upper[self.floor_rows] = max(self._floor_z_ned, x[2]) - x_ref[1:, 2]
         return lower, upper
 
+    def active_constraints(self, solution: np.ndarray) -> tuple[str, ...]:
+        """The constraint groups ("rotors", "tilt", "floor") the plan touches (ACTIVE_MARGIN)."""
+        rows = self._inequalities @ solution
+        lower = self._lower[self._inequality_rows]
+        upper = self._upper[self._inequality_rows]
+        touching = (rows >= upper - ACTIVE_MARGIN) | (rows <= lower + ACTIVE_MARGIN)
+        start = self._inequality_rows.start
+        groups = {
+            "rotors": self.rotor_rows,
+            "tilt": slice(self.tilt_upper_rows.start, self.tilt_lower_rows.stop),
+            "floor": self.floor_rows,
+        }
+        return tuple(
+            name
+            for name, rows_of in groups.items()
+            if touching[rows_of.start - start : rows_of.stop - start].any()
+        )
+
+    def rotor_excess_n(self, wrench: np.ndarray) -> float:
+        """How far the rotor thrusts a wrench needs lie outside the limits (0 when inside)."""
+        thrusts = self.mixer.rotor_thrusts(wrench)
+        mixer = self.mixer
+        return float(
+            max(0.0, np.max(thrusts - mixer.thrust_max_n), np.max(mixer.thrust_min_n - thrusts))
+        )
+
+    def _solve(self, u_ref0: np.ndarray, started_s: float):
+        """OSQP's result and this tick's status: OSQP's, or ROTOR_LIMITS_MISSED."""
+        result = self._solver.solve(raise_error=False)
+        iterations = result.info.iter
+        if result.info.status_val == self._solved and self._misses_rotor_limits(u_ref0, result):
+            left_s = self.solve_time_limit_s - (time.perf_counter() - started_s)
+            if left_s > 0:
+                tight = self.eps * REFINE_FACTOR
+                self._solver.update_settings(eps_abs=tight, eps_rel=tight, time_limit=left_s)
+                result = self._solver.solve(raise_error=False)
+                iterations += result.info.iter
+                self._solver.update_settings(
+                    eps_abs=self.eps, eps_rel=self.eps, time_limit=self.solve_time_limit_s
+                )
+        status = result.info.status
+        if result.info.status_val == self._solved and self._misses_rotor_limits(u_ref0, result):
+            status = ROTOR_LIMITS_MISSED
+        return result, status, iterations
+
+    def _misses_rotor_limits(self, u_ref0: np.ndarray, result) -> bool:
+        return self.rotor_excess_n(u_ref0 + result.x[self.first_input]) > ROTOR_TOLERANCE_N
+
     def command(self, x, ref_state, ref_wrench, ref_wrench_rate) -> ControlOutput:
-        """Solve for this tick; the ref arrays hold horizon + 1 samples from now."""
+        """Solve for this tick; the ref arrays hold horizon + 1 samples from now.
+
+        info: "status" (OSQP's, or ROTOR_LIMITS_MISSED), "iterations", "planned_wrench" (before
+        the mixer clips it); on a solved tick also "planned_states" (the plan's 12-states for
+        stages 1..N) and "active_constraints".
+        """
         started = time.perf_counter()
-        nx = self.model.nx
+        n, nx = self.horizon, self.model.nx
         x_ref, u_ref = model_reference(
             self.model, self.tau_m_s, ref_state, ref_wrench, ref_wrench_rate
         )
         lower, upper = self.bounds(x, x_ref, u_ref)
         self._solver.update(l=lower, u=upper)
-        result = self._solver.solve(raise_error=False)
-        if result.info.status_val == self._solved:
+        result, status, iterations = self._solve(u_ref[0], started)
+        info = {"status": status, "iterations": iterations}
+        solved = status != ROTOR_LIMITS_MISSED and result.info.status_val == self._solved
+        if solved:
             u = u_ref[0] + result.x[self.first_input]
-            predicted = x_ref[1, :NX] + result.x[nx : nx + NX]
-            fallback = False
+            errors = result.x[nx : self._nxv].reshape(n, nx)
+            plan = x_ref[1:, :NX] + errors[:, :NX]
+            predicted = plan[0]
+            info["planned_states"] = plan
+            info["active_constraints"] = self.active_constraints(result.x)
         else:
             u = self.lqr.law(x, x_ref[0], u_ref[0])
             predicted = self.lqr.predict(x, x_ref, u_ref, u)
-            fallback = True
             self.fallback_count += 1
+            self.timeout_count += result.info.status_val == self._timed_out
+        info["planned_wrench"] = u  # before the mixer clips it: what the QP or the fallback asked
         solve_ms = (time.perf_counter() - started) * 1e3
         return saturated_output(
             self.mixer,
             u,
-            fallback=fallback,
+            fallback=not solved,
             solve_ms=solve_ms,
             predicted_state=predicted,
-            # planned_wrench: before the mixer clipped it (what the QP or the fallback asked)
-            info={
-                "iterations": result.info.iter,
-                "status": result.info.status,
-                "planned_wrench": u,
-            },
+            info=info,
         )
