@@ -1,18 +1,22 @@
 """Benchmark the MPC tick, the same QP written in cvxpy, and a closed-loop flight; prints JSON.
 
-    python tools/bench_mpc.py --json            # full run (about a minute)
+    python tools/bench_mpc.py --json            # full run (a few minutes)
     python tools/bench_mpc.py --json --quick    # a smaller sample
 
 What is timed:
 - mavquad: one MPC tick (`MPCController.command`: bounds update + OSQP solve + extraction) at
-  N = 20 with every constraint (rotors, soft tilt, soft floor), replayed over the ticks of a
-  recorded flight (the shaped step, then the helix) so that warm starts are as in flight;
+  N = 20 with every constraint (rotors, soft tilt, soft floor), with its default time limit,
+  replayed over the ticks of recorded flights so that warm starts are as in flight. The ticks
+  come in sets, reported apart: where no constraint binds (the shaped step, the helix) and where
+  they do (the raw setpoint step, hover in 50 km/h wind with light turbulence, a 3 m offset);
+  per set the share of ticks whose plan touches a constraint, tick p50/p99, fallbacks, timeouts,
+  and the largest rotor-limit violation of a solved tick's first command (N);
 - cvxpy: the same QP in cvxpy's DPP form (parameters for everything that changes per tick),
   solved with the same solver (OSQP) and the same settings; its first input is compared with
-  mavquad's on every tick, as a share of each wrench axis's full scale (rotor thrust, torque);
-  each runs its whole sequence on its own, so neither pays for the other's cache misses;
+  mavquad's on every solved tick, as a share of each wrench axis's full scale (rotor thrust,
+  torque); each runs its whole sequence on its own, so neither pays for the other's cache misses;
 - a 20 s in-process flight (1 kHz physics, 100 Hz MPC): wall-clock time.
-Each solver replays the sequence `--repeats` times and the replay with the lowest median is
+Each solver replays each set `--repeats` times and the replay with the lowest median is
 reported (the one least disturbed by whatever else the machine runs).
 """
 
@@ -24,12 +28,19 @@ import time
 
 import numpy as np
 
-from mavquad.analysis.experiments import experiment_runs, fly_run
+from mavquad.analysis.experiments import Run, experiment_runs, fly_run
 from mavquad.control.common import model_reference
 from mavquad.control.config import ControllerConfig
-from mavquad.control.mpc import CHECK_TERMINATION_EVERY, SLACK_LINEAR, SLACK_QUADRATIC
+from mavquad.control.mpc import (
+    CHECK_TERMINATION_EVERY,
+    ROTOR_LIMITS_MISSED,
+    SLACK_LINEAR,
+    SLACK_QUADRATIC,
+    TIMED_OUT,
+)
+from mavquad.core.frames import paper_to_ned
 from mavquad.core.vehicle import load_vehicle
-from mavquad.planning.trajectories import Helix
+from mavquad.planning.trajectories import Helix, Hover
 from mavquad.sim.physics import Plant
 from mavquad.sim.runner import fly
 
@@ -46,15 +57,30 @@ class Recorder:
         return self.controller.command(x, *window)
 
 
-def record_ticks(vehicle, config, flights=(("step", "mpc"), ("spiral", "mpc")), max_ticks=None):
-    """The inputs of every MPC tick of the recorded flights."""
-    ticks = []
-    for experiment, label in flights:
-        run = next(r for r in experiment_runs(experiment, vehicle, 0, config) if r.label == label)
-        recorder = Recorder(run.config.build_controller(vehicle))
-        fly_run(vehicle, run, recorder)
-        ticks += recorder.ticks
-    return ticks[:max_ticks]
+# (set name, experiment, run label): the flights whose ticks are replayed, set by set
+TICK_SETS = (
+    ("step", "step", "mpc"),  # shaped: no constraint binds
+    ("helix", "spiral", "mpc"),
+    ("raw_step", "step", "mpc_raw"),  # the setpoint jumps: rotors and tilt bind
+    ("wind", "wind", "mpc_dryden"),  # 50 km/h takes 41.5° of 45°: gusts push it to the limit
+    ("large_offset", None, None),  # hover, released 3 m off to the side
+)
+LARGE_OFFSET_M = 3.0
+
+
+def tick_set_run(vehicle, config, experiment, label) -> Run:
+    """The flight one tick set replays."""
+    if experiment is None:
+        hover = Hover(paper_to_ned((0.0, 0.0, 2.0)))
+        return Run("large_offset", config, hover, 5.0, initial_offset=((1, LARGE_OFFSET_M),))
+    return next(r for r in experiment_runs(experiment, vehicle, 0, config) if r.label == label)
+
+
+def record_ticks(vehicle, run, max_ticks=None):
+    """The inputs of every MPC tick of a recorded flight."""
+    recorder = Recorder(run.config.build_controller(vehicle))
+    fly_run(vehicle, run, recorder)
+    return recorder.ticks[:max_ticks]
 
 
 class CvxpyMPC:
@@ -153,25 +179,51 @@ def best_of(repeats, make_controller, ticks):
     )
 
 
+def tick_set_summary(mpc, seconds, outputs) -> dict:
+    """One set's replay: how often a constraint binds, tick time, fallbacks and their causes."""
+    solved = [out for out in outputs if not out.fallback]
+    statuses = [out.info["status"] for out in outputs]
+    return {
+        "ticks": len(outputs),
+        "active_constraint_share": float(
+            np.mean([bool(out.info.get("active_constraints")) for out in outputs])
+        ),
+        "tick_ms": percentiles_ms(seconds),
+        "fallbacks": len(outputs) - len(solved),
+        "timeouts": statuses.count(TIMED_OUT),
+        "rotor_limits_missed": statuses.count(ROTOR_LIMITS_MISSED),
+        "max_rotor_violation_solved_n": max(
+            (mpc.rotor_excess_n(out.info["planned_wrench"]) for out in solved), default=None
+        ),
+    }
+
+
 def bench(quick: bool, repeats: int) -> dict:
     vehicle = load_vehicle()
     config = ControllerConfig(controller="mpc", horizon=20)
-    ticks = record_ticks(vehicle, config, max_ticks=600 if quick else None)
-    # each solver replays the whole sequence on its own, so neither pays for the other's
-    # cache misses; the cvxpy twin takes its bounds from an MPC of its own
-    ours_s, outputs = best_of(repeats, lambda: config.build_controller(vehicle), ticks)
-    cvx_s, cvx_wrenches = best_of(
-        repeats, lambda: CvxpyMPC(config.build_controller(vehicle)), ticks
-    )
     probe = config.build_controller(vehicle)
     mixer = probe.mixer
     scale = np.concatenate([[4 * mixer.thrust_max_n], mixer.torque_scale_nm])
-    diffs = [
-        np.max(np.abs(w - out.wrench) / scale)
-        for w, out in zip(cvx_wrenches, outputs, strict=True)
-        if not out.fallback
-    ]
+    sets, ours_s, cvx_s, diffs = {}, [], [], []
+    for name, experiment, label in TICK_SETS:
+        run = tick_set_run(vehicle, config, experiment, label)
+        ticks = record_ticks(vehicle, run, max_ticks=200 if quick else None)
+        # each solver replays the whole sequence on its own, so neither pays for the other's
+        # cache misses; the cvxpy twin takes its bounds from an MPC of its own
+        seconds, outputs = best_of(repeats, lambda: config.build_controller(vehicle), ticks)
+        cvx_seconds, cvx_wrenches = best_of(
+            repeats, lambda: CvxpyMPC(config.build_controller(vehicle)), ticks
+        )
+        sets[name] = tick_set_summary(probe, seconds, outputs)
+        ours_s += seconds
+        cvx_s += cvx_seconds
+        diffs += [
+            np.max(np.abs(w - out.info["planned_wrench"]) / scale)
+            for w, out in zip(cvx_wrenches, outputs, strict=True)
+            if not out.fallback
+        ]
     mpc, cvxpy = percentiles_ms(ours_s), percentiles_ms(cvx_s)
+    violations = [v["max_rotor_violation_solved_n"] for v in sets.values()]
     return {
         "horizon": 20,
         "state_dim": probe.model.nx,
@@ -179,13 +231,16 @@ def bench(quick: bool, repeats: int) -> dict:
             "variables": int(probe.cost_matrix.shape[0]),
             "constraints": int(probe.constraint_matrix.shape[0]),
         },
+        "solve_time_limit_ms": probe.solve_time_limit_s * 1e3,
         "repeats": repeats,
+        "tick_sets": sets,
         "mpc_tick_ms": mpc,
         "cvxpy_tick_ms": cvxpy,
         "speedup_median": cvxpy["median"] / mpc["median"],
         "solution_max_difference_of_full_scale": float(np.max(diffs)) if diffs else None,
         "solution_p99_difference_of_full_scale": float(np.percentile(diffs, 99)) if diffs else None,
-        "fallback_ticks": int(sum(out.fallback for out in outputs)),
+        "fallback_ticks": sum(v["fallbacks"] for v in sets.values()),
+        "max_rotor_violation_solved_n": max((v for v in violations if v is not None), default=None),
         "closed_loop_20s": closed_loop(vehicle, config),
     }
 

@@ -47,8 +47,10 @@ _TILT_INSCRIBED = math.cos(math.pi / _TILT_SIDES)
 # Tilt and floor are soft: a slack per stage with an exact (linear) and a quadratic penalty, so
 # the QP stays feasible when the state starts outside them (a gust) and returns inside. The
 # penalty is exact only while it exceeds the constraint's multiplier, which grows with the error
-# through the terminal cost: 1e3 let a 2 m offset lean the last stages 2° past 45°; 1e4 holds the
-# plan to the limit up to about 5 m (tests/test_controllers.py checks 2 m per axis).
+# through the terminal cost: 1e3 let a 2 m offset lean the last stages 5° past 45°; 1e4 holds
+# the plan to the limit from 2 m and 1 m/s off per axis (tests/test_controllers.py), not from
+# 2 m off moving away at 2.8 m/s (2° past). Larger penalties loosen OSQP's relative dual
+# tolerance instead: at 1e5 the hardest of them leans at most 18° (1e4: 45°).
 SLACK_LINEAR = 1e4
 SLACK_QUADRATIC = 1e4
 # Warm-started ticks converge in a few iterations; OSQP's default test every 25 wastes ~20
@@ -61,6 +63,8 @@ CHECK_TERMINATION_EVERY = 5
 ROTOR_TOLERANCE_N = 1e-3
 REFINE_FACTOR = 1e-2
 ROTOR_LIMITS_MISSED = "solved outside rotor limits"
+# OSQP's own word for it; it says "solved inaccurate" instead when time runs out near the answer
+TIMED_OUT = "run time limit reached"
 # The solve's share of the control period by default: the tick also runs the estimator, the
 # reference window, this controller's Python around OSQP (which OSQP's clock does not see), the
 # LQR if it falls back, and the output; and in real time the MAVLink I/O and the scheduler's jitter.
@@ -198,7 +202,10 @@ class MPCController:
         self._solver.solve(raise_error=False)
         self._solver.update_settings(time_limit=time_limit_s)
         self._solved = osqp.SolverStatus.OSQP_SOLVED
-        self._timed_out = osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED
+        self._out_of_time = (
+            osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED,
+            osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+        )
         self._inequality_rows = slice(self.rotor_rows.start, self.floor_rows.stop)
         self._inequalities = constraints[self._inequality_rows]
 
@@ -243,7 +250,7 @@ class MPCController:
         )
 
     def _solve(self, u_ref0: np.ndarray, started_s: float):
-        """OSQP's result and this tick's status: OSQP's, or ROTOR_LIMITS_MISSED."""
+        """(OSQP's result, status: OSQP's or TIMED_OUT or ROTOR_LIMITS_MISSED, iterations)."""
         result = self._solver.solve(raise_error=False)
         iterations = result.info.iter
         if result.info.status_val == self._solved and self._misses_rotor_limits(u_ref0, result):
@@ -259,6 +266,8 @@ class MPCController:
         status = result.info.status
         if result.info.status_val == self._solved and self._misses_rotor_limits(u_ref0, result):
             status = ROTOR_LIMITS_MISSED
+        elif result.info.status_val in self._out_of_time and result.info.iter < self.max_iter:
+            status = TIMED_OUT
         return result, status, iterations
 
     def _misses_rotor_limits(self, u_ref0: np.ndarray, result) -> bool:
@@ -267,9 +276,9 @@ class MPCController:
     def command(self, x, ref_state, ref_wrench, ref_wrench_rate) -> ControlOutput:
         """Solve for this tick; the ref arrays hold horizon + 1 samples from now.
 
-        info: "status" (OSQP's, or ROTOR_LIMITS_MISSED), "iterations", "planned_wrench" (before
-        the mixer clips it); on a solved tick also "planned_states" (the plan's 12-states for
-        stages 1..N) and "active_constraints".
+        info: "status" (OSQP's, TIMED_OUT or ROTOR_LIMITS_MISSED), "iterations",
+        "planned_wrench" (before the mixer clips it); on a solved tick also "planned_states" (the
+        plan's 12-states for stages 1..N) and "active_constraints".
         """
         started = time.perf_counter()
         n, nx = self.horizon, self.model.nx
@@ -292,7 +301,7 @@ class MPCController:
             u = self.lqr.law(x, x_ref[0], u_ref[0])
             predicted = self.lqr.predict(x, x_ref, u_ref, u)
             self.fallback_count += 1
-            self.timeout_count += result.info.status_val == self._timed_out
+            self.timeout_count += status == TIMED_OUT
         info["planned_wrench"] = u  # before the mixer clips it: what the QP or the fallback asked
         solve_ms = (time.perf_counter() - started) * 1e3
         return saturated_output(
