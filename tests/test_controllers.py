@@ -151,8 +151,8 @@ unflyable_moves = st.tuples(st.floats(-3, 3), st.floats(-3, 3), st.floats(1.5, 3
 @given(offset=state_offsets, move=flyable_moves)
 def test_mpc_commands_respect_rotor_limits(offset, move):
     """Whatever the state and the move ahead, the QP solves and its planned first command,
-    before the mixer clips it, fits every rotor's limits to 1e-3 N (the LQR law's does not,
-    in 299 of 300 such draws)."""
+    before the mixer clips it, fits every rotor's limits to 1e-3 N (the LQR law's mostly does
+    not: with the rotor rows dropped this test fails)."""
     x = _state(offset)
     out = _mpc().command(x, *_move_window(x[:3], x[:3] + move))
     assert not out.fallback, out.info["status"]
@@ -172,7 +172,7 @@ def test_mpc_solved_only_within_rotor_limits(offset, move):
 
 
 def test_issue_case_solves_within_rotor_limits():
-    """Seed 15's draw: OSQP called it solved 0.065 N past the limits; polished, it is on them."""
+    """Seed 15's draw: OSQP called it solved 0.065 N past the limits; refined, it is on them."""
     x, window = _infeasible_move((1.5, 0.0, 0.0), (1.4921875, 0.0, 0.75))
     out = _mpc().command(x, *window)
     assert out.info["status"] == "solved"

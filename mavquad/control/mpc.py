@@ -11,8 +11,8 @@ bounds:
 
 With P from the Riccati equation the MPC equals the LQR wherever no constraint is active.
 A solve that fails, hits its iteration or time limit, or plans a first command outside the rotor
-limits by more than ROTOR_TOLERANCE_N (after one refinement at a tighter tolerance, in the time
-left) falls back to the saturated LQR for that tick.
+limits by more than ROTOR_TOLERANCE_N (after one refinement: a tighter tolerance and a polish, in
+the time left) falls back to the saturated LQR for that tick.
 """
 
 from __future__ import annotations
@@ -47,19 +47,19 @@ _TILT_INSCRIBED = math.cos(math.pi / _TILT_SIDES)
 # Tilt and floor are soft: a slack per stage with an exact (linear) and a quadratic penalty, so
 # the QP stays feasible when the state starts outside them (a gust) and returns inside. The
 # penalty is exact only while it exceeds the constraint's multiplier, which grows with the error
-# through the terminal cost: 1e3 let a 2 m offset lean the last stages 5° past 45°; 1e4 holds
-# the plan to the limit from 2 m and 1 m/s off per axis (tests/test_controllers.py), not from
-# 2 m off moving away at 2.8 m/s (2° past). Larger penalties loosen OSQP's relative dual
-# tolerance instead: at 1e5 the hardest of them leans at most 18° (1e4: 45°).
+# through the terminal cost: at 1e3 a 2 m offset planned its last stages past 45°; 1e4 holds the
+# plan from 2 m and 1 m/s off per axis (both checked in tests/test_controllers.py), not from 2 m
+# off moving away at 2.8 m/s. A larger penalty loosens OSQP's relative dual tolerance instead.
 SLACK_LINEAR = 1e4
 SLACK_QUADRATIC = 1e4
 # Warm-started ticks converge in a few iterations; OSQP's default test every 25 wastes ~20
 CHECK_TERMINATION_EVERY = 5
 # OSQP stops when ‖Ax - z‖∞ ≤ eps_abs + eps_rel·max(‖Ax‖∞, ‖z‖∞): one large row (a reference
 # wrench of 10³ N·m on an infeasible move) loosens every row, rotor rows included, to 0.1 N.
-# Polishing (an active-set solve after ADMM) brings a solved plan onto its limits; where it
-# fails, ADMM goes on at a REFINE_FACTOR tighter tolerance; a first command still further out
-# than ROTOR_TOLERANCE_N is not trusted and the tick falls back.
+# A plan whose first command is further out than ROTOR_TOLERANCE_N is refined in the time left:
+# ADMM goes on at a REFINE_FACTOR tighter tolerance, then polishes (an active-set solve that puts
+# the plan on its limits; OSQP's clock does not see it, and it doubles a median tick, so only
+# then). Still out, the plan is not trusted and the tick falls back.
 ROTOR_TOLERANCE_N = 1e-3
 REFINE_FACTOR = 1e-2
 ROTOR_LIMITS_MISSED = "solved outside rotor limits"
@@ -191,7 +191,7 @@ class MPCController:
             self._upper,
             verbose=False,
             warm_starting=True,
-            polishing=True,
+            polishing=False,
             eps_abs=eps,
             eps_rel=eps,
             max_iter=max_iter,
@@ -243,8 +243,8 @@ class MPCController:
 
     def rotor_excess_n(self, wrench: np.ndarray) -> float:
         """How far the rotor thrusts a wrench needs lie outside the limits (0 when inside)."""
-        thrusts = self.mixer.rotor_thrusts(wrench)
         mixer = self.mixer
+        thrusts = mixer.rotor_thrusts(wrench)
         return float(
             max(0.0, np.max(thrusts - mixer.thrust_max_n), np.max(mixer.thrust_min_n - thrusts))
         )
@@ -257,11 +257,16 @@ class MPCController:
             left_s = self.solve_time_limit_s - (time.perf_counter() - started_s)
             if left_s > 0:
                 tight = self.eps * REFINE_FACTOR
-                self._solver.update_settings(eps_abs=tight, eps_rel=tight, time_limit=left_s)
+                self._solver.update_settings(
+                    eps_abs=tight, eps_rel=tight, time_limit=left_s, polishing=True
+                )
                 result = self._solver.solve(raise_error=False)
                 iterations += result.info.iter
                 self._solver.update_settings(
-                    eps_abs=self.eps, eps_rel=self.eps, time_limit=self.solve_time_limit_s
+                    eps_abs=self.eps,
+                    eps_rel=self.eps,
+                    time_limit=self.solve_time_limit_s,
+                    polishing=False,
                 )
         status = result.info.status
         if result.info.status_val == self._solved and self._misses_rotor_limits(u_ref0, result):
