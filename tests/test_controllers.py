@@ -132,7 +132,7 @@ level_starts = st.tuples(
 @given(offset=level_starts)
 def test_mpc_plan_stays_within_the_tilt_limit(offset):
     """Level, up to 2 m and 1 m/s off per axis: the whole plan stays within 45°. (Moving away
-    at 2.8 m/s the last stages lean 2° past: see SLACK_LINEAR.)"""
+    at 2.8 m/s the last stages lean 2° past: see TILT_SLACK_LINEAR.)"""
     out = _mpc().command(_state(offset), *_hover_window(21))
     assert not out.fallback, out.info["status"]
     assert _plan_tilt_rad(out) <= TILT + 1e-3

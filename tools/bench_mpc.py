@@ -33,9 +33,10 @@ from mavquad.control.common import model_reference
 from mavquad.control.config import ControllerConfig
 from mavquad.control.mpc import (
     CHECK_TERMINATION_EVERY,
+    FLOOR_SLACK_LINEAR,
     ROTOR_LIMITS_MISSED,
-    SLACK_LINEAR,
     SLACK_QUADRATIC,
+    TILT_SLACK_LINEAR,
     TIMED_OUT,
 )
 from mavquad.core.frames import paper_to_ned
@@ -105,12 +106,17 @@ class CvxpyMPC:
         q_half = np.sqrt(np.diag(mpc.q))
         r_half = np.sqrt(np.diag(mpc.r))
         riccati_half = np.linalg.cholesky(mpc.lqr.riccati + 1e-12 * np.eye(nx)).T
-        cost = 0.5 * (
-            cp.sum_squares(self.e[:n] @ np.diag(q_half))
-            + cp.sum_squares(riccati_half @ self.e[n])
-            + cp.sum_squares(self.du @ np.diag(r_half))
-            + SLACK_QUADRATIC * (cp.sum_squares(tilt_slack) + cp.sum_squares(floor_slack))
-        ) + SLACK_LINEAR * (cp.sum(tilt_slack) + cp.sum(floor_slack))
+        cost = (
+            0.5
+            * (
+                cp.sum_squares(self.e[:n] @ np.diag(q_half))
+                + cp.sum_squares(riccati_half @ self.e[n])
+                + cp.sum_squares(self.du @ np.diag(r_half))
+                + SLACK_QUADRATIC * (cp.sum_squares(tilt_slack) + cp.sum_squares(floor_slack))
+            )
+            + TILT_SLACK_LINEAR * cp.sum(tilt_slack)
+            + FLOOR_SLACK_LINEAR * cp.sum(floor_slack)
+        )
         tilt = self.e[1:, 3:5] @ mpc.tilt_normals.T
         slack_columns = cp.reshape(tilt_slack, (n, 1), order="F") @ np.ones((1, sides))
         rotors = self.du @ mpc.mixer.inverse.T

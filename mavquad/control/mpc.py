@@ -50,7 +50,10 @@ _TILT_INSCRIBED = math.cos(math.pi / _TILT_SIDES)
 # through the terminal cost: at 1e3 a 2 m offset planned its last stages past 45°; 1e4 holds the
 # plan from 2 m and 1 m/s off per axis (both checked in tests/test_controllers.py), not from 2 m
 # off moving away at 2.8 m/s. A larger penalty loosens OSQP's relative dual tolerance instead.
-SLACK_LINEAR = 1e4
+# The floor keeps 1e3: at 1e4 a take-off from the floor needed 800-1500 iterations on its first
+# ticks instead of 25-210.
+TILT_SLACK_LINEAR = 1e4
+FLOOR_SLACK_LINEAR = 1e3
 SLACK_QUADRATIC = 1e4
 # Warm-started ticks converge in a few iterations; OSQP's default test every 25 wastes ~20
 CHECK_TERMINATION_EVERY = 5
@@ -164,7 +167,8 @@ class MPCController:
             format="csc",
         )
         linear_cost = np.zeros(cost.shape[0])
-        linear_cost[-2 * n :] = SLACK_LINEAR
+        linear_cost[-2 * n : -n] = TILT_SLACK_LINEAR
+        linear_cost[-n:] = FLOOR_SLACK_LINEAR
         self.tilt_normals = tilt_rows[:, 3:5]
         self.tilt_bound_rad = _TILT_INSCRIBED * tilt_max_rad
         self.first_input = slice(self._nxv, self._nxv + nu)
