@@ -9,8 +9,8 @@ What is timed:
   replayed over the ticks of recorded flights so that warm starts are as in flight. The ticks
   come in sets, reported apart: where no constraint binds (the shaped step, the helix) and where
   they do (the raw setpoint step, hover in 50 km/h wind with light turbulence, a 3 m offset);
-  per set the share of ticks whose plan touches a constraint, tick p50/p99, fallbacks, timeouts,
-  and the largest rotor-limit violation of a solved tick's first command (N);
+  per set the share of solved ticks whose plan touches a constraint, tick p50/p99, fallbacks,
+  timeouts, and the largest rotor-limit violation of a solved tick's first command (N);
 - cvxpy: the same QP in cvxpy's DPP form (parameters for everything that changes per tick),
   solved with the same solver (OSQP) and the same settings; its first input is compared with
   mavquad's on every solved tick, as a share of each wrench axis's full scale (rotor thrust,
@@ -191,9 +191,12 @@ def tick_set_summary(mpc, seconds, outputs) -> dict:
     statuses = [out.info["status"] for out in outputs]
     return {
         "ticks": len(outputs),
-        "active_constraint_share": float(
-            np.mean([bool(out.info.get("active_constraints")) for out in outputs])
-        ),
+        # a fallback tick has no plan to look at: the share is of the solved ones
+        "active_constraint_share_of_solved": float(
+            np.mean([bool(out.info["active_constraints"]) for out in solved])
+        )
+        if solved
+        else None,
         "tick_ms": percentiles_ms(seconds),
         "fallbacks": len(outputs) - len(solved),
         "timeouts": statuses.count(TIMED_OUT),
