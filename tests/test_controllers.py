@@ -141,8 +141,8 @@ def test_mpc_plan_stays_within_the_tilt_limit(offset):
 state_offsets = st.lists(st.floats(-1.0, 1.0), min_size=12, max_size=12).map(
     lambda v: np.array(v) * np.array([2, 2, 1, 0.3, 0.3, 1, 2, 2, 1, 1, 1, 1])
 )
-# Moves over 1 s (smooth: the peak acceleration is 5.8 m/s² per metre): at most 1 m down keeps
-# the flat reference's thrust above zero; 1-3 m down asks to fall faster than gravity
+# Moves over 1 s (smoothstep7: the peak acceleration is 7.5 m/s² per metre): at most 1 m down
+# keeps the flat reference's thrust above zero; 1.5-3 m down asks to fall faster than gravity
 flyable_moves = st.tuples(st.floats(-3, 3), st.floats(-3, 3), st.floats(-3, 1))
 unflyable_moves = st.tuples(st.floats(-3, 3), st.floats(-3, 3), st.floats(1.5, 3))
 
@@ -180,7 +180,8 @@ def test_issue_case_solves_within_rotor_limits():
 
 
 def test_plan_past_the_rotor_limits_falls_back_to_lqr():
-    """A draw whose plan stays 0.1 N out after polishing and refinement: the LQR flies it."""
+    """A draw whose plan stays out after refinement (its polish fails): the LQR flies it.
+    Hypothesis found it; it hangs on OSQP's numerics, so a new OSQP may need a new draw."""
     offset = np.zeros(12)
     offset[10] = -0.5625
     x = _state(offset)
