@@ -180,16 +180,20 @@ def test_issue_case_solves_within_rotor_limits():
 
 
 def test_plan_past_the_rotor_limits_falls_back_to_lqr():
-    """A draw whose plan stays out after refinement (its polish fails): the LQR flies it.
-    Hypothesis found it; it hangs on OSQP's numerics, so a new OSQP may need a new draw."""
+    """A draw whose first solve lands outside the rotor limits (hypothesis found it): either the
+    refinement, in the time it has left, brings the plan within them, or the LQR flies the tick
+    and says why; never a plan past the limits.  It hangs on OSQP's numerics and on the time
+    the refinement gets, so a new OSQP may need a new draw."""
     offset = np.zeros(12)
     offset[10] = -0.5625
     x = _state(offset)
     window = _move_window(x[:3], np.array([-2.5859375, 0.0, 2.75]))
     mpc = _mpc()
     out = mpc.command(x, *window)
-    assert out.fallback and out.info["status"] == ROTOR_LIMITS_MISSED
-    assert mpc.fallback_count == 1 and mpc.timeout_count == 0
+    if not out.fallback:
+        assert _rotor_excess_n(out.info["planned_wrench"]) <= ROTOR_TOLERANCE_N
+        return
+    assert out.info["status"] in (ROTOR_LIMITS_MISSED, TIMED_OUT)
     lqr = LQRController(VEHICLE, MODEL).command(x, *(w[:2] for w in window))
     np.testing.assert_allclose(out.wrench, lqr.wrench)
 

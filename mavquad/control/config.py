@@ -40,6 +40,10 @@ class ControllerConfig:
     measured: tuple[int, ...] = MEASURED_ALL
     yaw_return_s: float | None = 2.0
     guard: GuardLimits | None = field(default_factory=GuardLimits)  # None: unguarded
+    # OSQP's wall-clock limit per solve; past it the tick falls back to the LQR.  Unbounded by
+    # default: in process and in lockstep no deadline waits; `mavquad fly` in real time gives it
+    # None, a share of the period (`mavquad.control.mpc.SOLVE_SHARE_OF_PERIOD`)
+    solve_time_limit_s: float | None = math.inf
 
     def __post_init__(self):
         if self.controller not in (*CONTROLLERS, "openloop"):
@@ -67,6 +71,7 @@ class ControllerConfig:
                 self.horizon,
                 math.radians(self.tilt_max_deg),
                 self.floor_altitude_m,
+                solve_time_limit_s=self.solve_time_limit_s,
             )
         if self.controller == "lqr":
             return LQRController(vehicle, model, self.weights)

@@ -267,7 +267,13 @@ def run_from_args(args) -> int:
             position_error_m=args.guard_position_error_m,
             tilt_margin_deg=args.guard_tilt_margin_deg,
         )
-    config = ControllerConfig(controller=args.controller, rate_hz=args.rate_hz, guard=guard)
+    config = ControllerConfig(
+        controller=args.controller,
+        rate_hz=args.rate_hz,
+        guard=guard,
+        # real time: a solve that would miss the tick falls back to the LQR; lockstep waits
+        solve_time_limit_s=math.inf if args.lockstep else None,
+    )
     pattern = pattern_segments(
         args.trajectory, vehicle, config, args.duration, args.takeoff_altitude_m
     )
