@@ -7,8 +7,11 @@ A sample is complete when both messages carry the same time_boot_ms (mavquad-sit
 them together) or when each has been renewed since the last sample, closer in time than half
 the faster stream's period (at least PAIR_TOLERANCE_MS; PX4 stamps them apart); of two renewed
 further apart the older waits for a newer partner, so a lost message never pairs its partner
-with a state a period later.
-It also keeps the autopilot's HEARTBEAT and landed state, passes its STATUSTEXTs on, hands
+with a state a period later.  With `odometry` set (PX4: ATTITUDE only streams once EKF2 uses
+GPS) each ODOMETRY is a sample by itself: local NED pose, velocity (NED or body FRD, rotated to
+NED) and body rates; its reset_counter changes are kept in `resets` with the step they made.
+It also keeps the autopilot's HEARTBEAT, pre-arm health (SYS_STATUS) and landed state, passes
+its STATUSTEXTs on, decodes PARAM_VALUE (PX4 sends integers bit-cast: `params_bytewise`), hands
 COMMAND_ACKs to waiters, and times TIMESYNC round trips (answers to `timesync_request`, ts1
 echoed: the lowest of the last ROUND_TRIPS_KEPT is the link's round-trip delay, since a busy
 host only ever adds to one).
@@ -17,12 +20,15 @@ host only ever adds to one).
 from __future__ import annotations
 
 import asyncio
+import struct
 import time
 from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
+
+from mavquad.core.frames import euler_from_quaternion, rotation_body_to_ned
 
 AUTOPILOT_COMPONENT = mavlink2.MAV_COMP_ID_AUTOPILOT1
 ONBOARD_COMPONENT = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # ours: ACKs to others are not
@@ -39,6 +45,9 @@ PAIR_TOLERANCE_MS = 5  # ATTITUDE and LOCAL_POSITION_NED this close describe one
 # closer than half the faster stream's period if that is longer
 TRANSITS_KEPT = 100  # samples the vehicle-to-our-clock offset is the lowest of (1 s at 100 Hz)
 INTERVALS_KEPT = 10  # time_boot_ms steps per message kind its period is the lowest of
+PREARM_HEALTHY = mavlink2.MAV_SYS_STATUS_PREARM_CHECK  # SYS_STATUS health: ready to arm
+_INTEGER_PARAMS = range(mavlink2.MAV_PARAM_TYPE_UINT8, mavlink2.MAV_PARAM_TYPE_INT32 + 1)
+_INTEGER_FORMATS = {1: "<B", 2: "<b", 3: "<H", 4: "<h", 5: "<I", 6: "<i"}  # by MAV_PARAM_TYPE
 
 
 @dataclass(frozen=True)
@@ -49,6 +58,15 @@ class Sample:
     time_boot_ms: int
     arrival_s: float  # time.monotonic()
     seq: int  # counts completed samples from 1
+
+
+@dataclass(frozen=True)
+class EstimatorReset:
+    """The vehicle's estimator reset its state (ODOMETRY reset_counter changed)."""
+
+    time_boot_ms: int
+    counter: int
+    step_m: float  # how far the position moved from the sample before
 
 
 class Telemetry:
@@ -79,6 +97,11 @@ class Telemetry:
         self.parameters: dict[str, float] = {}  # PARAM_VALUE answers, by name
         self._new_parameter = asyncio.Event()
         self.restarts = 0  # times time_boot_ms went back by more than RESTART_BACKSTEP_MS
+        self.odometry = False  # samples from ODOMETRY instead of ATTITUDE + LOCAL_POSITION_NED
+        self.params_bytewise = False  # integer PARAM_VALUEs are bit-cast into the float (PX4)
+        self.prearm_ok: bool | None = None  # SYS_STATUS pre-arm health; None: never told
+        self.reset_counter: int | None = None  # ODOMETRY's, latest
+        self.resets: list[EstimatorReset] = []
 
     @property
     def round_trip_s(self) -> float | None:
@@ -108,18 +131,23 @@ class Telemetry:
             if msg.type not in _NOT_VEHICLES and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID:
                 self.heartbeat, self.heartbeat_s = msg, self.clock()
                 self._new_heartbeat.set()
-        elif kind == "ATTITUDE":
+        elif kind == "ODOMETRY":
+            if self.odometry:
+                self._odometry(msg)
+        elif kind == "SYS_STATUS":
+            self.prearm_ok = bool(msg.onboard_control_sensors_health & PREARM_HEALTHY)
+        elif kind == "ATTITUDE" and not self.odometry:
             self._note_interval(kind, self._attitude, msg)
             self._attitude, self._fresh_attitude = msg, True
             self._pair()
-        elif kind == "LOCAL_POSITION_NED":
+        elif kind == "LOCAL_POSITION_NED" and not self.odometry:
             self._note_interval(kind, self._position, msg)
             self._position, self._fresh_position = msg, True
             self._pair()
         elif kind == "EXTENDED_SYS_STATE":
             self.landed_state, self._landed_state_s = msg.landed_state, self.clock()
         elif kind == "PARAM_VALUE":
-            self.parameters[msg.param_id] = float(msg.param_value)
+            self.parameters[msg.param_id] = self._param_value(msg)
             self._new_parameter.set()
         elif kind == "STATUSTEXT":
             if self.on_text is not None:
@@ -132,6 +160,33 @@ class Telemetry:
             ours = msg.target_component in (0, self.own_component)  # 0: before MAVLink 2
             if ours and waiter is not None and not waiter.done():
                 waiter.set_result(msg)
+
+    def _param_value(self, msg) -> float:
+        """The value of a PARAM_VALUE: its float, or the integer bit-cast into it (PX4)."""
+        if self.params_bytewise and msg.param_type in _INTEGER_PARAMS:
+            raw = struct.pack("<f", msg.param_value)
+            size = struct.calcsize(_INTEGER_FORMATS[msg.param_type])
+            return float(struct.unpack(_INTEGER_FORMATS[msg.param_type], raw[:size])[0])
+        return float(msg.param_value)
+
+    def _odometry(self, msg) -> None:
+        """One ODOMETRY in local NED: a sample by itself (velocity turned to NED if body)."""
+        if msg.frame_id != mavlink2.MAV_FRAME_LOCAL_NED:
+            return
+        roll, pitch, yaw = euler_from_quaternion(tuple(msg.q))
+        velocity = np.array([msg.vx, msg.vy, msg.vz])
+        if msg.child_frame_id == mavlink2.MAV_FRAME_BODY_FRD:
+            velocity = rotation_body_to_ned(roll, pitch, yaw) @ velocity
+        elif msg.child_frame_id != mavlink2.MAV_FRAME_LOCAL_NED:
+            return
+        position = np.array([msg.x, msg.y, msg.z])
+        stamp = msg.time_usec // 1000
+        if self.reset_counter is not None and msg.reset_counter != self.reset_counter:
+            step = np.linalg.norm(position - self.sample.state[:3]) if self.sample else 0.0
+            self.resets.append(EstimatorReset(stamp, msg.reset_counter, float(step)))
+        self.reset_counter = msg.reset_counter
+        rates = [msg.rollspeed, msg.pitchspeed, msg.yawspeed]
+        self._complete(np.array([*position, roll, pitch, yaw, *velocity, *rates]), stamp)
 
     def _note_interval(self, kind: str, last, msg) -> None:
         if last is not None and msg.time_boot_ms > last.time_boot_ms:
@@ -160,8 +215,11 @@ class Telemetry:
             [pos.x, pos.y, pos.z, att.roll, att.pitch, att.yaw, pos.vx, pos.vy, pos.vz]
             + [att.rollspeed, att.pitchspeed, att.yawspeed]
         )
+        self._complete(state, max(att.time_boot_ms, pos.time_boot_ms))
+
+    def _complete(self, state: np.ndarray, stamp: int) -> None:
+        """The next sample: state, taken at the vehicle's time stamp (ms)."""
         seq = self.sample.seq + 1 if self.sample else 1
-        stamp = max(att.time_boot_ms, pos.time_boot_ms)
         now = self.clock()
         if self.sample is not None:
             restarted = stamp < self.sample.time_boot_ms - RESTART_BACKSTEP_MS

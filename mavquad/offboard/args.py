@@ -65,6 +65,11 @@ def add_arguments(parser) -> None:
         help="times a restarted vehicle is taken over again: handshake, then the mission anew",
     )
     parser.add_argument(
+        "--set-guid-options",
+        action="store_true",
+        help="ArduPilot: set GUID_OPTIONS bit 3 (thrust is thrust) if clear (default: refuse)",
+    )
+    parser.add_argument(
         "--signing-key",
         help="MAVLink 2 signing key file (32 bytes or 64 hex digits, mode 600): sign all we "
         "send, drop unsigned or badly signed packets",

@@ -1,13 +1,19 @@
 """`mavquad fly`: fly a MAVLink vehicle offboard with the MPC or LQR controller.
 
 The flow: wait for an autopilot HEARTBEAT (component 1) -> pick the output its autopilot type
-takes (`mavquad.offboard.outputs`: which message, which offboard mode, ArduPilot's GUIDED_NOGPS
-thrust
-semantics) -> ask for ATTITUDE and LOCAL_POSITION_NED at the loop rate -> take the first sample
-as home -> start the control loop holding home (`mavquad.offboard.loop`) -> after 1 s of
-setpoints switch to the offboard mode (retrying with backoff) and arm, in the order the
-autopilot wants -> fly the mission (take-off, the named pattern, landing, all relative to
-home) -> detect touchdown -> disarm.
+takes (`mavquad.offboard.outputs`: which message, which offboard mode, which samples) -> ask for
+its samples (ATTITUDE and LOCAL_POSITION_NED, or ODOMETRY) at the loop rate, and its status ->
+wait, with progress on stderr, for its position estimate and its pre-arm readiness (SYS_STATUS),
+then check the sample rate it streams -> check the parameters the offboard mode needs
+(ArduPilot GUID_OPTIONS bit 3; `--set-guid-options` sets it) -> start the control loop holding
+where the vehicle is (`mavquad.offboard.loop`) -> after 1 s of setpoints switch to the offboard
+mode (retrying with backoff) and arm, in the order the autopilot wants -> wait its spool-up
+(ArduPilot: arming delay) -> take home (the plan's origin) from the latest sample at take-off,
+after any estimator reset or jump on the ground, and restart the estimator there -> fly the
+mission (take-off, the named pattern, landing, all relative to home) -> the generic autopilot:
+detect touchdown, disarm; PX4 and ArduPilot: once the pattern is flown, their own LAND, which
+disarms by itself (a disarm is asked for on the ground only).  Estimator resets the vehicle
+reports (ODOMETRY reset_counter) are logged; in flight the guard trips on a jump > 1 m.
 Our own HEARTBEAT (onboard controller, component 191) goes out at 1 Hz all along, and so does
 a TIMESYNC request: the lowest of the last five round trips is the delay the control loop
 compensates (its estimate runs at the sample's time and is predicted over the whole round
@@ -77,7 +83,13 @@ ARM_TIMEOUT_S = 3.5  # 8 tries (0.25 s, then every 0.5 s): on a link losing 20 %
 # one try in three goes unanswered, and all eight about once in 3000
 STREAM_ACK_TIMEOUT_S = 1.0  # SET_MESSAGE_INTERVAL is only a request: no ACK is not an error
 PARAM_TIMEOUT_S = 1.0  # for the parameters asked for; those untold take their defaults
+READY_TIMEOUT_S = 120.0  # for position and pre-arm readiness (ArduPilot SITL: ~42 s, PX4 ~35 s)
+READY_REPORT_S = 5.0  # progress on stderr this often while waiting
+RATE_CHECK_S = 1.0  # samples counted this long once ready ...
+RATE_SHARE_MIN = 0.8  # ... below this share of the loop rate is warned about
+AUTOPILOT_LAND_TIMEOUT_S = 40.0  # for its LAND to disarm (PX4 SIH from 1 m: ~10 s)
 LANDED_TIMEOUT_S = 5.0  # after the landing reference ends, disarm even without touchdown
+LIFTOFF_M = 0.05  # above home: airborne (when the vehicle does not say so)
 EXTENDED_SYS_STATE_HZ = 5.0
 SUPERVISOR_PERIOD_S = 0.05
 TIMESYNC_PERIOD_S = 1.0
@@ -133,6 +145,8 @@ class Flight:
         self.mission: Sequence | None = None
         self.signals = 0
         self.retakes_s: list[float] = []  # from a failsafe noticed to our mode again
+        self.liftoff_s: float | None = None  # flight time the vehicle left the ground
+        self._resets_told = 0  # estimator resets logged so far
         self.vehicle_restarted = False  # its time_boot_ms went back in flight
         self.outcome = "flown"  # or "interrupted", "guard", "error"
         self.outcome_reason: str | None = None
@@ -261,15 +275,22 @@ class Flight:
             self.autopilot = autopilot_for(heartbeat.autopilot)
         except ValueError as exc:
             raise FlightError(str(exc), EXIT_USAGE) from None
+        ap = self.autopilot
         if self.output_name == "auto":
-            self.output_name = self.autopilot.output
-        streams = [(mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 1e6 / EXTENDED_SYS_STATE_HZ)]
-        if not args.lockstep:  # in lockstep the vehicle sends both on every tick by itself
+            self.output_name = ap.output
+        self.telemetry.odometry, self.telemetry.params_bytewise = ap.odometry, ap.params_bytewise
+        status_us = 1e6 / EXTENDED_SYS_STATE_HZ
+        streams = [(mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, status_us)]
+        if ap.prearm_check:
+            streams.append((mavlink2.MAVLINK_MSG_ID_SYS_STATUS, status_us))
+        if not args.lockstep:  # in lockstep the vehicle sends its samples every tick by itself
             interval_us = 1e6 / self.config.rate_hz
-            streams += [
-                (mavlink2.MAVLINK_MSG_ID_ATTITUDE, interval_us),
-                (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, interval_us),
-            ]
+            samples = (
+                [mavlink2.MAVLINK_MSG_ID_ODOMETRY]
+                if ap.odometry
+                else [mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED]
+            )
+            streams += [(message_id, interval_us) for message_id in samples]
         for message_id, interval in streams:
             result = await self._before_take_off(
                 self._command(
@@ -281,12 +302,13 @@ class Flight:
             if result != mavlink2.MAV_RESULT_ACCEPTED:
                 name = mavlink2.mavlink_map[message_id].msgname
                 warn(f"the vehicle did not accept streaming {name}: {result_name(result)}")
-        first = await self._before_take_off(self.telemetry.wait_sample(args.heartbeat_timeout_s))
-        if first is None:
-            raise FlightError(
-                f"no ATTITUDE and LOCAL_POSITION_NED from the vehicle within "
-                f"{args.heartbeat_timeout_s:g} s"
-            )
+        await self._before_take_off(self._wait_ready())
+        if not args.lockstep:
+            await self._before_take_off(self._check_rate())
+        if ap.required_bits is not None:
+            await self._before_take_off(self._require_bits(*ap.required_bits))
+        self._tell_resets()  # those on the ground so far: the plan's origin is taken after them
+        first = self.telemetry.sample
         self.home = first.state[:3].copy()
         # the MPC's floor sits as deep as the landing goes, so it never holds the vehicle off
         # the ground it lands on
@@ -315,6 +337,97 @@ class Flight:
         self._loop_task = asyncio.create_task(self.loop.run())
         self._tasks.append(self._loop_task)
 
+    async def _wait_ready(self) -> None:
+        """Wait for a position estimate (fresh samples) and, if the autopilot reports it, its
+        pre-arm readiness; say on stderr what is awaited every READY_REPORT_S."""
+        telemetry, ap = self.telemetry, self.autopilot
+        started = reported = time.monotonic()
+        samples = "ODOMETRY" if ap.odometry else "ATTITUDE and LOCAL_POSITION_NED"
+        while True:
+            now = time.monotonic()
+            if telemetry.stale(now):
+                awaited = f"position estimate ({samples})"
+            elif ap.prearm_check and not telemetry.prearm_ok:
+                awaited = "pre-arm checks (SYS_STATUS)"
+            else:
+                return
+            waited_s = now - started
+            if waited_s > READY_TIMEOUT_S:
+                raise FlightError(
+                    f"the vehicle's {awaited} did not come within {READY_TIMEOUT_S:g} s"
+                )
+            if now - reported >= READY_REPORT_S:
+                reported = now
+                limit = f"{READY_TIMEOUT_S:g} s"
+                warn(f"waiting for the vehicle's {awaited}: {waited_s:.0f} s of {limit}")
+            await asyncio.sleep(SUPERVISOR_PERIOD_S)
+
+    async def _check_rate(self) -> None:
+        """Count the samples of RATE_CHECK_S; warn if far below the loop rate asked for."""
+        first = self.telemetry.sample.seq
+        await asyncio.sleep(RATE_CHECK_S)
+        rate_hz = (self.telemetry.sample.seq - first) / RATE_CHECK_S
+        if rate_hz < RATE_SHARE_MIN * self.config.rate_hz:
+            warn(
+                f"the vehicle sends {rate_hz:.0f} samples/s, not the {self.config.rate_hz:g} asked"
+                " for: the estimator predicts between them"
+            )
+
+    async def _require_bits(self, name: str, bits: int) -> None:
+        """The offboard mode needs parameter name's bits set: check; set them with consent."""
+        value = await self._read_parameter(name)
+        if value is None:
+            warn(f"the vehicle did not tell {name}: flying on, assuming bits {bits} are set")
+            return
+        if int(value) & bits == bits:
+            return
+        wanted = int(value) | bits
+        if not self.args.set_guid_options:
+            raise FlightError(
+                f"{name} is {int(value)}: {self.autopilot.mode_name} needs bits {bits} set "
+                f"({name} {wanted}); set it, or pass --set-guid-options to let mavquad do it",
+                EXIT_USAGE,
+            )
+        self.telemetry.parameters.pop(name, None)
+        self.link.send(
+            self.link.mav.param_set_encode(
+                self.args.target_system,
+                AUTOPILOT_COMPONENT,
+                name.encode(),
+                float(wanted),
+                mavlink2.MAV_PARAM_TYPE_REAL32,
+            )
+        )
+        told = await self.telemetry.wait_parameters((name,), PARAM_TIMEOUT_S)
+        if int(told.get(name, value)) != wanted:
+            raise FlightError(f"setting {name} to {wanted} was not confirmed")
+        warn(f"set {name} {int(value)} -> {wanted}")
+
+    async def _read_parameter(self, name: str) -> float | None:
+        """One parameter's value as the vehicle tells it, None if it does not."""
+        self.telemetry.parameters.pop(name, None)
+        self.link.send(
+            self.link.mav.param_request_read_encode(
+                self.args.target_system, AUTOPILOT_COMPONENT, name.encode(), -1
+            )
+        )
+        return (await self.telemetry.wait_parameters((name,), PARAM_TIMEOUT_S)).get(name)
+
+    def _tell_resets(self) -> None:
+        """Log the vehicle's estimator resets not logged yet (in flight: at what time)."""
+        resets = self.telemetry.resets
+        for reset in resets[self._resets_told :]:
+            when = (
+                f"in flight at {self.loop.flight_time_s:.2f} s"
+                if self.loop is not None and self.loop.flying
+                else "on the ground"
+            )
+            warn(
+                f"the vehicle's estimator reset {when} (reset_counter {reset.counter}): "
+                f"position moved {reset.step_m:.2f} m"
+            )
+        self._resets_told = len(resets)
+
     async def _read_attitude_p(self) -> tuple[float, float, float]:
         """The autopilot's attitude P gains from its parameters, defaults for those untold."""
         defaults = self.autopilot.attitude_p
@@ -333,7 +446,10 @@ class Flight:
 
     async def _take_off(self) -> None:
         """Stream setpoints for PRESTREAM_S, switch to the offboard mode and arm (in the order
-        the autopilot wants), start the plan.  A signal meanwhile lands once airborne."""
+        the autopilot wants), wait its spool-up, then start the plan from where the vehicle is
+        (its estimate may have reset or jumped since the handshake).  The estimator restarts
+        there, so the time on the ground winds nothing up.  A signal meanwhile lands once
+        airborne."""
         ticks = math.ceil(PRESTREAM_S * self.config.rate_hz)
         await self._before_take_off(self._until(lambda: self.loop.sent >= ticks))
         if not self.autopilot.arm_first:
@@ -346,7 +462,16 @@ class Flight:
                 with contextlib.suppress(FlightError):
                     await self._disarm(force=False)  # still on the ground
                 raise
+        armed_s = time.monotonic()
+        await self._until(lambda: time.monotonic() - armed_s >= self.autopilot.spool_s)
+        self._tell_resets()
+        sample = self.telemetry.sample
+        self.home = sample.state[:3].copy()
+        self.mission = mission(
+            self.pattern, self.home, sample.state[5], self.args.takeoff_altitude_m
+        )
         self.loop.start()
+        self.loop.replan(self.mission)
 
     async def _arm(self) -> None:
         result = await self._command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1,), ARM_TIMEOUT_S)
@@ -394,7 +519,7 @@ class Flight:
                 loop.stop()
                 await self._disarm(force=True)
                 return EXIT_INTERRUPTED
-            if self.signals >= 2:
+            if self.signals >= 2 or (self.signals and self.autopilot.lands_itself):
                 self._ended("interrupted", "signal")
                 await self._hand_back(hold=False)
                 return EXIT_INTERRUPTED
@@ -429,6 +554,10 @@ class Flight:
                 continue
             if in_mode:
                 seen_in_mode, confirmed_s = True, telemetry.heartbeat_s
+            self._tell_resets()
+            self._note_liftoff()
+            if self.autopilot.lands_itself and self._landing_started():
+                return await self._land_by_autopilot()
             if self._landing_at_ground() and self._touched_down():
                 break
         await self._disarm(force=False, patience_s=LANDED_TIMEOUT_S)
@@ -456,6 +585,30 @@ class Flight:
             ) from None
         self.retakes_s.append(time.monotonic() - noticed)
         warn(f"back in {self.autopilot.mode_name} after {self.retakes_s[-1]:.2f} s")
+
+    def _note_liftoff(self) -> None:
+        """Log when the vehicle leaves the ground (it says so, or it is LIFTOFF_M up)."""
+        if self.liftoff_s is not None:
+            return
+        in_air = self.telemetry.landed_state == mavlink2.MAV_LANDED_STATE_IN_AIR
+        if in_air or self.telemetry.sample.state[2] < self.home[2] - LIFTOFF_M:
+            self.liftoff_s = self.loop.flight_time_s
+            warn(f"airborne {self.liftoff_s:.2f} s after the take-off started")
+
+    def _landing_started(self) -> bool:
+        start_s, _ = self.loop.plan.trajectory.span_s("landing")
+        return self.loop.plan_time_s >= start_s
+
+    async def _land_by_autopilot(self) -> int:
+        """The pattern is flown: stop commanding, the autopilot's LAND, wait for its disarm."""
+        self.loop.stop()
+        if await self._autopilot_lands("landing"):
+            return 0
+        raise FlightError(
+            f"the vehicle is still armed {AUTOPILOT_LAND_TIMEOUT_S:g} s after its "
+            f"{self.autopilot.land_name}",
+            hand_back=False,
+        )
 
     def _landing_at_ground(self) -> bool:
         """The plan is landing and its reference has reached the ground."""
@@ -509,27 +662,39 @@ class Flight:
         for it to land and disarm itself (a disarm is asked for on the ground only)."""
         if self.loop is not None:
             self.loop.stop()
-        ap, telemetry = self.autopilot, self.telemetry
-        modes = [(ap.hold_name, ap.hold_params)] if hold else []
-        for name, params in [*modes, (ap.land_name, ap.land_params)]:
-            result = await self._command(
-                mavlink2.MAV_CMD_DO_SET_MODE,
-                (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *params),
-                MODE_TIMEOUT_S,
-            )
-            warn(f"handing back: {name}: {result_name(result)}")
-            if name == ap.hold_name and result == mavlink2.MAV_RESULT_ACCEPTED:
+        ap = self.autopilot
+        if hold:
+            result = await self._set_mode_once(ap.hold_params)
+            warn(f"handing back: {ap.hold_name}: {result_name(result)}")
+            if result == mavlink2.MAV_RESULT_ACCEPTED:
                 await asyncio.sleep(HOLD_S)
-        deadline = time.monotonic() + HANDBACK_LAND_TIMEOUT_S
+        if not await self._autopilot_lands("handing back", HANDBACK_LAND_TIMEOUT_S):
+            warn(f"the vehicle is still armed {HANDBACK_LAND_TIMEOUT_S:g} s after the hand-back")
+
+    async def _autopilot_lands(self, why: str, timeout_s: float = AUTOPILOT_LAND_TIMEOUT_S):
+        """Switch to the autopilot's LAND and wait for it to disarm the vehicle by itself; on
+        the ground but still armed after timeout_s, disarm.  True once disarmed."""
+        ap, telemetry = self.autopilot, self.telemetry
+        result = await self._set_mode_once(ap.land_params)
+        warn(f"{why}: {ap.land_name}: {result_name(result)}")
+        deadline = time.monotonic() + timeout_s
         while telemetry.armed and time.monotonic() < deadline:
             await asyncio.sleep(SUPERVISOR_PERIOD_S)
         if not telemetry.armed:
             warn("the autopilot landed and disarmed the vehicle")
-            return
+            return True
         if self.home is not None and telemetry.on_ground(self.home[2]):
             await self._disarm(force=False, patience_s=LANDED_TIMEOUT_S)
-            return
-        warn(f"the vehicle is still armed {HANDBACK_LAND_TIMEOUT_S:g} s after the hand-back")
+            return True
+        return False
+
+    async def _set_mode_once(self, params) -> int | None:
+        """DO_SET_MODE to a custom mode (param2, param3); its result (None: unanswered)."""
+        return await self._command(
+            mavlink2.MAV_CMD_DO_SET_MODE,
+            (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *params),
+            MODE_TIMEOUT_S,
+        )
 
     async def _supervise(self) -> None:
         """Wait one supervisor period; raise what the control loop died of, if it did."""

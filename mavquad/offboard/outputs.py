@@ -32,13 +32,18 @@ an offboard computer (MAV_CMD_DO_SET_MODE param1 = 1 custom, param2 / param3 = c
   arming enters by itself while setpoints stream, so it arms first and confirms the mode after.
 - MAV_AUTOPILOT_PX4: rates; OFFBOARD, main mode 6 (HEARTBEAT custom_mode 6 << 16), before
   arming.  Setpoints must stream for about a second before the switch and keep coming
-  (COM_OF_LOSS_T, 1 s).
-- MAV_AUTOPILOT_ARDUPILOTMEGA (Copter): rates; GUIDED_NOGPS, mode 20, before arming.  Untested.
-  ArduCopter reads SET_ATTITUDE_TARGET's thrust as a climb-rate demand (0.5 = hold
-  altitude) unless GUID_OPTIONS bit 3 (value 8, "SetAttitudeTarget interprets thrust as
-  thrust") is set: set it, or the normalized thrust sent here is misread.  Attitude and rate
-  targets time out after GUID_TIMEOUT (default 3 s).  (ArduPilot wiki,
-  copter-commands-in-guided-mode; ArduCopter mode_guided.cpp.)
+  (COM_OF_LOSS_T, 1 s).  Samples from ODOMETRY (ATTITUDE is not streamed until EKF2 uses
+  GPS); integer parameters come bit-cast; AUTO.LAND ends the mission and disarms by itself.
+- MAV_AUTOPILOT_ARDUPILOTMEGA (Copter): rates; GUIDED_NOGPS, mode 20, before arming (flown
+  against ArduCopter 4.6.2 SITL, tests/test_ardupilot.py).  ArduCopter reads
+  SET_ATTITUDE_TARGET's thrust as a climb-rate demand (0.5 = hold altitude) unless
+  GUID_OPTIONS bit 3 (value 8, "SetAttitudeTarget interprets thrust as thrust") is set: the
+  supervisor checks it (and sets it with the user's consent).  Attitude and rate targets
+  time out after GUID_TIMEOUT (default 3 s): it then levels and holds altitude.  Arming waits
+  ARMING_DELAY (2 s) and a 0.5 s spool-up; LAND ends the mission and disarms by itself.
+  (ArduPilot wiki, copter-commands-in-guided-mode; ArduCopter mode_guided.cpp.)
+
+Both: pre-arm readiness is SYS_STATUS health bit MAV_SYS_STATUS_PREARM_CHECK.
 """
 
 from __future__ import annotations
@@ -89,6 +94,12 @@ class Autopilot:
     hold_params: tuple[float, float]  # DO_SET_MODE param2, param3
     land_name: str  # and its own landing, which disarms at touchdown
     land_params: tuple[float, float]
+    odometry: bool = False  # samples from ODOMETRY (else ATTITUDE + LOCAL_POSITION_NED)
+    prearm_check: bool = False  # wait for SYS_STATUS pre-arm health before arming
+    spool_s: float = 0.0  # after arming, before the plan's clock starts: arming delay, spool-up
+    lands_itself: bool = False  # the mission ends in its LAND, which disarms by itself
+    required_bits: tuple[str, int] | None = None  # a parameter whose bits must be set
+    params_bytewise: bool = False  # integer parameters come bit-cast in PARAM_VALUE
 
 
 AUTOPILOTS = {
@@ -117,6 +128,11 @@ AUTOPILOTS = {
         (4, 3),
         "AUTO.LAND",
         (4, 6),
+        odometry=True,  # ATTITUDE only streams once EKF2 fuses GPS; ODOMETRY all along
+        prearm_check=True,
+        spool_s=0.2,  # its motors answer the first thrust at once (lift-off 0.4-0.8 s)
+        lands_itself=True,  # AUTO.LAND disarms ~10 s after the command
+        params_bytewise=True,
     ),
     mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA: Autopilot(
         "ardupilot",
@@ -130,6 +146,10 @@ AUTOPILOTS = {
         (5, 0),
         "LAND",
         (9, 0),
+        prearm_check=True,
+        spool_s=2.6,  # ARMING_DELAY 2 s, then MOT_SPOOL_TIME 0.5 s once thrust is positive
+        lands_itself=True,  # LAND disarms ~2.4 s after touchdown; a disarm in flight FAILS
+        required_bits=("GUID_OPTIONS", 8),  # bit 3: SET_ATTITUDE_TARGET thrust is thrust
     ),
 }
 
