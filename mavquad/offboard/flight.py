@@ -313,7 +313,10 @@ class Flight:
         # the MPC's floor sits as deep as the landing goes, so it never holds the vehicle off
         # the ground it lands on
         self.config = config = replace(
-            self.config, floor_altitude_m=-(self.home[2] + LANDING_BELOW_M)
+            self.config,
+            floor_altitude_m=-(self.home[2] + LANDING_BELOW_M),
+            noise=ap.noise or self.config.noise,
+            measured=ap.measured or self.config.measured,
         )
         self.mission = mission(self.pattern, self.home, first.state[5], args.takeoff_altitude_m)
         attitude_p = args.attitude_p

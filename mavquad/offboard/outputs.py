@@ -62,6 +62,7 @@ from mavquad.core.frames import (
 )
 from mavquad.core.mixer import Mixer
 from mavquad.core.vehicle import Vehicle
+from mavquad.estimation.kalman import MEASURED_POSE, NoiseLevels
 from mavquad.mavlink.link import MavLink
 from mavquad.mavlink.telemetry import AUTOPILOT_COMPONENT
 
@@ -100,6 +101,8 @@ class Autopilot:
     lands_itself: bool = False  # the mission ends in its LAND, which disarms by itself
     required_bits: tuple[str, int] | None = None  # a parameter whose bits must be set
     params_bytewise: bool = False  # integer parameters come bit-cast in PARAM_VALUE
+    noise: NoiseLevels | None = None  # of its estimates, for our estimator (None: the default)
+    measured: tuple[int, ...] | None = None  # states our estimator fuses (None: all)
 
 
 AUTOPILOTS = {
@@ -133,6 +136,10 @@ AUTOPILOTS = {
         spool_s=0.2,  # its motors answer the first thrust at once (lift-off 0.4-0.8 s)
         lands_itself=True,  # AUTO.LAND disarms ~10 s after the command
         params_bytewise=True,
+        # EKF2's velocity in SIH disagrees with its own position by ~0.3 m/s (hover: mean vy
+        # 0.34 m/s, dy/dt -0.02 m/s): ours comes from the positions
+        measured=MEASURED_POSE + (9, 10, 11),
+        noise=NoiseLevels(position_m=0.01, attitude_rad=0.01, rate_radps=0.1),
     ),
     mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA: Autopilot(
         "ardupilot",
