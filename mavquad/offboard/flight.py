@@ -1,19 +1,20 @@
 """`mavquad fly`: fly a MAVLink vehicle offboard with the MPC or LQR controller.
 
 The flow: wait for an autopilot HEARTBEAT (component 1) -> pick the output its autopilot type
-takes (`mavquad.offboard.outputs`: which message, which offboard mode, which samples) -> ask for
-its samples (ATTITUDE and LOCAL_POSITION_NED, or ODOMETRY) at the loop rate, and its status ->
-wait, with progress on stderr, for its position estimate and its pre-arm readiness (SYS_STATUS),
-then check the sample rate it streams -> check the parameters the offboard mode needs
-(ArduPilot GUID_OPTIONS bit 3; `--set-guid-options` sets it) -> start the control loop holding
-where the vehicle is (`mavquad.offboard.loop`) -> after 1 s of setpoints switch to the offboard
-mode (retrying with backoff) and arm, in the order the autopilot wants -> wait its spool-up
-(ArduPilot: arming delay) -> take home (the plan's origin) from the latest sample at take-off,
-after any estimator reset or jump on the ground, and restart the estimator there -> fly the
-mission (take-off, the named pattern, landing, all relative to home) -> the generic autopilot:
-detect touchdown, disarm; PX4 and ArduPilot: once the pattern is flown, their own LAND, which
-disarms by itself (a disarm is asked for on the ground only).  Estimator resets the vehicle
-reports (ODOMETRY reset_counter) are logged; in flight the guard trips on a jump > 1 m.
+takes (`mavquad.offboard.outputs`: which message, which offboard mode, which samples) -> ask
+for its samples (ATTITUDE and LOCAL_POSITION_NED, or ODOMETRY) at the loop rate, and its status
+-> wait, with progress on stderr, for its position estimate and pre-arm readiness, then check
+the sample rate it streams -> check the parameters the offboard mode needs (ArduPilot
+GUID_OPTIONS bit 3; `--set-guid-options` sets it) -> start the control loop holding where the
+vehicle is (`mavquad.offboard.loop`) -> after 1 s of setpoints (and its pre-arm readiness,
+SYS_STATUS) switch to the offboard mode (retrying with backoff) and arm, in the order the
+autopilot wants -> wait its spool-up (ArduPilot: arming delay) -> take home (the plan's origin)
+from the latest sample at take-off, after any estimator reset or jump on the ground, and
+restart the estimator there -> fly the mission (take-off, the named pattern, landing, all
+relative to home) -> the generic autopilot: detect touchdown, disarm; PX4 and ArduPilot: once
+the pattern is flown, their own LAND, which disarms by itself (a disarm is asked for on the
+ground only). Estimator resets the vehicle reports (ODOMETRY reset_counter) are logged; in
+flight the guard trips on a jump > 1 m.
 Our own HEARTBEAT (onboard controller, component 191) goes out at 1 Hz all along, and so does
 a TIMESYNC request: the lowest of the last five round trips is the delay the control loop
 compensates (its estimate runs at the sample's time and is predicted over the whole round
@@ -302,7 +303,10 @@ class Flight:
             if result != mavlink2.MAV_RESULT_ACCEPTED:
                 name = mavlink2.mavlink_map[message_id].msgname
                 warn(f"the vehicle did not accept streaming {name}: {result_name(result)}")
-        await self._before_take_off(self._wait_ready())
+        # ready before the loop starts, unless ready only on setpoints (`_wait_ready`): a loop
+        # run long on the ground, through the estimator's jumps, starts its flight badly
+        in_our_mode = self.telemetry.heartbeat.custom_mode == ap.custom_mode
+        await self._before_take_off(self._wait_ready(prearm=not in_our_mode))
         if not args.lockstep:
             await self._before_take_off(self._check_rate())
         if ap.required_bits is not None:
@@ -340,9 +344,12 @@ class Flight:
         self._loop_task = asyncio.create_task(self.loop.run())
         self._tasks.append(self._loop_task)
 
-    async def _wait_ready(self) -> None:
-        """Wait for a position estimate (fresh samples) and, if the autopilot reports it, its
-        pre-arm readiness; say on stderr what is awaited every READY_REPORT_S."""
+    async def _wait_ready(self, prearm: bool) -> None:
+        """Wait for a position estimate (fresh samples) and, with prearm, the autopilot's
+        pre-arm readiness if it reports one; say on stderr what is awaited every READY_REPORT_S.
+        PX4 judges readiness in its current mode: disarmed in OFFBOARD (where its last flight
+        may have left it) it is ready only while setpoints stream, so then that waits until
+        they do."""
         telemetry, ap = self.telemetry, self.autopilot
         started = reported = time.monotonic()
         samples = "ODOMETRY" if ap.odometry else "ATTITUDE and LOCAL_POSITION_NED"
@@ -350,7 +357,7 @@ class Flight:
             now = time.monotonic()
             if telemetry.stale(now):
                 awaited = f"position estimate ({samples})"
-            elif ap.prearm_check and not telemetry.prearm_ok:
+            elif prearm and ap.prearm_check and not telemetry.prearm_ok:
                 awaited = "pre-arm checks (SYS_STATUS)"
             else:
                 return
@@ -455,6 +462,7 @@ class Flight:
         airborne."""
         ticks = math.ceil(PRESTREAM_S * self.config.rate_hz)
         await self._before_take_off(self._until(lambda: self.loop.sent >= ticks))
+        await self._before_take_off(self._wait_ready(prearm=True))
         if not self.autopilot.arm_first:
             await self._set_mode()
         await self._arm()

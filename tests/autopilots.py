@@ -1,0 +1,183 @@
+"""Real autopilot SITLs for the tests: ArduCopter and PX4 (SIH) from ../shared, booted once each.
+
+A boot takes 30-45 s before the vehicle has a position estimate, so `start_early` boots the
+SITLs a session needs as soon as its tests are collected (conftest.py) and the modules' fixtures
+take them over (`take`); `stop_all` ends whatever is left.  Each runs in its own temporary
+folder on its own instance and UDP ports (ArduPilot instances 3-6, PX4 2-4, ports 25000-25999),
+a child of this process, stopped by its pid.  `fly` runs `mavquad fly` against one; after it
+exited, `observe` listens on the same port (the SITL keeps sending there) to see what the
+vehicle does on its own.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from sitl_harness import ROOT, Client
+
+SHARED = ROOT.parent / "shared"
+VEHICLES = Path(__file__).resolve().parent / "vehicles"
+STOP_TIMEOUT_S = 10.0
+READY_S = 150.0  # a flight's handshake waits up to 120 s for position and pre-arm readiness
+# PX4: EKF2 height from SIH's exact range finder; stock EKF2 height is metres off (research
+# notes, /tmp/research/px4/NOTES.md section 5); no flight logs
+PX4_OVERRIDES = "SDLOG_MODE=-1 EKF2_HGT_REF=2 EKF2_RNG_CTRL=2 EKF2_BARO_CTRL=0 EKF2_GPS_CTRL=5"
+ARDUPILOT_HOME = "-35.363261,149.165230,584,90"  # heading 90: far from north
+
+
+@dataclass(frozen=True)
+class Kind:
+    """One autopilot: where its SITL is found, how it is started, how it is flown."""
+
+    name: str
+    env_var: str
+    script: str
+    port: int  # the SITL sends MAVLink here; `mavquad fly` listens
+    instance: int
+    system_id: int
+    vehicle: Path
+    fly_args: tuple[str, ...] = ()
+    env: dict = field(default_factory=dict)
+
+    def folder(self) -> Path | None:
+        """The SITL's folder ($env_var, else <repo>/../shared/<name>), None if absent."""
+        folder = Path(os.environ.get(self.env_var) or SHARED / self.name)
+        return folder if (folder / self.script).is_file() else None
+
+    def skip_reason(self) -> str:
+        return (
+            f"no {self.name} SITL: neither ${self.env_var} nor {SHARED / self.name} "
+            f"has {self.script}"
+        )
+
+    def command(self, run_dir: Path) -> list[str]:
+        script = str(self.folder() / self.script)
+        if self.name == "px4":  # offboard link, GCS link (unused), run folder
+            return [script, str(self.port), str(self.port + 10), str(run_dir)]
+        return [script, str(self.port), str(run_dir)]
+
+
+ARDUPILOT = Kind(
+    "ardupilot",
+    "MAVQUAD_ARDUPILOT_DIR",
+    "run-sitl",
+    port=25310,
+    instance=3,
+    system_id=1,
+    vehicle=VEHICLES / "ardupilot_plus.toml",
+    env={"SITL_INSTANCE": "3", "SITL_HOME": ARDUPILOT_HOME},
+)
+PX4 = Kind(
+    "px4",
+    "MAVQUAD_PX4_DIR",
+    "run-sitl",
+    port=25320,
+    instance=2,
+    system_id=3,  # PX4_INSTANCE + 1
+    vehicle=VEHICLES / "px4_sih.toml",
+    fly_args=("--rate-hz", "50"),  # its ODOMETRY streams at 50 Hz; MPC at 100 Hz on 2 busy cores
+    env={"PX4_INSTANCE": "2", "PX4_PARAM_OVERRIDES": PX4_OVERRIDES},
+)
+KINDS = {kind.name: kind for kind in (ARDUPILOT, PX4)}
+
+
+class AutopilotSitl:
+    """One running SITL of kind, in a temporary folder, until `stop`."""
+
+    def __init__(self, kind: Kind):
+        self.kind = kind
+        self.run_dir = Path(tempfile.mkdtemp(prefix=f"mavquad-{kind.name}-"))
+        self._log = open(self.run_dir / "sitl.out", "w")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen(
+            kind.command(self.run_dir / "run"),
+            env={**os.environ, **kind.env},
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,  # PX4's start-up scripts run children: stop them together
+        )
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self) -> None:
+        if self.alive():
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            try:
+                self.proc.wait(STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+        self._log.close()
+        shutil.rmtree(self.run_dir, ignore_errors=True)
+
+
+_started: dict[str, AutopilotSitl] = {}
+
+
+def start_early(name: str) -> None:
+    """Boot the SITL of autopilot name now, if it is there and not booted yet."""
+    kind = KINDS[name]
+    if name not in _started and kind.folder() is not None:
+        _started[name] = AutopilotSitl(kind)
+
+
+def take(name: str) -> AutopilotSitl:
+    """The SITL of autopilot name, booted early or now; its module's fixture stops it."""
+    start_early(name)
+    return _started.pop(name)
+
+
+def stop_all() -> None:
+    while _started:
+        _started.popitem()[1].stop()
+
+
+def fly(sitl: AutopilotSitl, log_dir: Path, *args: str) -> subprocess.Popen:
+    """`mavquad fly` against sitl with its vehicle file, logging in log_dir."""
+    kind = sitl.kind
+    command = [
+        *(sys.executable, "-m", "mavquad.cli", "fly"),
+        *("--connect", f"udpin:127.0.0.1:{kind.port}", "--target-system", str(kind.system_id)),
+        *("--vehicle", str(kind.vehicle), "--log", str(log_dir), *kind.fly_args, *args),
+    ]
+    return subprocess.Popen(
+        command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+
+
+def finish(proc: subprocess.Popen, timeout_s: float) -> tuple[int, str, str]:
+    """Wait for a flight; its exit status, stdout and stderr (killed after timeout_s)."""
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        raise AssertionError(f"mavquad fly did not finish in {timeout_s} s\n{out}\n{err}") from None
+    return proc.returncode, out, err
+
+
+def observe(sitl: AutopilotSitl) -> Client:
+    """Listen where the SITL sends (after `mavquad fly` exited): the vehicle on its own."""
+    return Client(sitl.kind.port, source_component=190)
+
+
+def metrics(log_dir: Path) -> dict:
+    return json.loads((log_dir / "metrics.json").read_text())
+
+
+def hovering(csv_path: Path) -> bool:
+    """The flight log (flushed every 0.5 s) shows the take-off done: 3 s flown, 0.8 m up."""
+    try:
+        log = np.genfromtxt(csv_path, delimiter=",", names=True)
+    except (FileNotFoundError, ValueError):
+        return False
+    return log.size > 1 and log["t"][-1] > 3.0 and -log["z"][-1] > 0.8

@@ -1,0 +1,28 @@
+"""Markers, and the autopilot SITLs booted as soon as the tests that fly them are collected."""
+
+from __future__ import annotations
+
+import autopilots
+
+# the test modules that fly each autopilot SITL (tests/autopilots.py)
+_MODULES = {"test_ardupilot.py": "ardupilot", "test_px4.py": "px4"}
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers", "autopilot: flies a real autopilot SITL from ../shared (skipped without it)"
+    )
+    config.addinivalue_line("markers", "slow: takes more than ~20 s")
+
+
+def pytest_collection_finish(session):
+    """Boot the SITLs the selected tests fly now: their 30-45 s boots overlap other tests."""
+    if session.config.option.collectonly:
+        return
+    wanted = {_MODULES.get(item.path.name) for item in session.items}
+    for name in sorted(wanted - {None}):
+        autopilots.start_early(name)
+
+
+def pytest_sessionfinish(session):
+    autopilots.stop_all()

@@ -1,0 +1,121 @@
+"""`mavquad fly` against ArduCopter 4.6.2 SITL (../shared/ardupilot), started facing east.
+
+One SITL boot serves the module (tests/autopilots.py boots it when the tests are collected):
+a refusal while GUID_OPTIONS bit 3 is clear, a demo flight (take-off, step, helix, its own
+LAND) that sets the bit with consent, and a flight whose controller is killed in the air.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+
+import autopilots
+import numpy as np
+import pytest
+from autopilots import ARDUPILOT
+from pymavlink.dialects.v20 import common as mavlink2
+
+pytestmark = [
+    pytest.mark.autopilot,
+    pytest.mark.slow,
+    pytest.mark.skipif(ARDUPILOT.folder() is None, reason=ARDUPILOT.skip_reason()),
+]
+FLIGHT_TIMEOUT_S = 240.0  # a first flight waits ~42 s for the estimate after the boot
+GUIDED_NOGPS = 20
+START_HEADING_DEG = 90.0  # autopilots.ARDUPILOT_HOME
+
+
+@pytest.fixture(scope="module")
+def sitl():
+    sitl = autopilots.take("ardupilot")
+    yield sitl
+    sitl.stop()
+
+
+def set_guid_options(sitl, value: int) -> None:
+    """Set GUID_OPTIONS on the vehicle (no flight running) and wait for its echo."""
+    client = autopilots.observe(sitl)
+    try:
+        client.wait("HEARTBEAT", timeout=5.0)
+        client.mav.param_set_send(1, 1, b"GUID_OPTIONS", value, mavlink2.MAV_PARAM_TYPE_INT8)
+        client.wait("PARAM_VALUE", lambda m: m.param_id == "GUID_OPTIONS", timeout=5.0)
+        client.mav.param_request_read_send(1, 1, b"GUID_OPTIONS", -1)
+        told = client.wait("PARAM_VALUE", lambda m: m.param_id == "GUID_OPTIONS", timeout=5.0)
+        assert told.param_value == value
+    finally:
+        client.close()
+
+
+def test_clear_guid_options_refused_in_one_line(sitl, tmp_path):
+    set_guid_options(sitl, 0)
+    code, _, err = autopilots.finish(autopilots.fly(sitl, tmp_path), FLIGHT_TIMEOUT_S)
+    assert code == 2, err
+    assert (
+        "mavquad: error: GUID_OPTIONS is 0: GUIDED_NOGPS needs bits 8 set (GUID_OPTIONS 8); "
+        "set it, or pass --set-guid-options to let mavquad do it"
+    ) in err.splitlines()
+    assert "Arming motors" not in err
+
+
+def test_demo_flight_at_heading_90_lands_itself(sitl, tmp_path):
+    set_guid_options(sitl, 0)
+    proc = autopilots.fly(sitl, tmp_path, "--trajectory", "demo", "--set-guid-options")
+    code, out, err = autopilots.finish(proc, FLIGHT_TIMEOUT_S)
+    assert code == 0, err
+    assert "mavquad: set GUID_OPTIONS 0 -> 8" in err.splitlines()
+    assert "mavquad: landing: LAND: MAV_RESULT_ACCEPTED" in err.splitlines()
+    assert "mavquad: the autopilot landed and disarmed the vehicle" in err.splitlines()
+    assert "refused" not in err
+    flight = autopilots.metrics(tmp_path)["flight"]
+    assert flight["rmse_m"] < 0.12, out  # measured 0.039 m (take-off, step, helix; rates)
+    log = np.genfromtxt(tmp_path / "flight.csv", delimiter=",", names=True)
+    # planned from the start heading, not north (measured 92.5 deg: the EKF is 2-4 deg off the
+    # truth), and flown at its plan's (the step turns it by 7 deg); measured within 3.5 deg
+    assert math.degrees(log["yaw_ref"][0]) == pytest.approx(START_HEADING_DEG, abs=5.0)
+    assert np.degrees(np.abs(log["yaw"] - log["yaw_ref"])).max() < 8.0
+    assert log["z"].min() < -1.5  # the helix climbs from the 1 m take-off
+    client = autopilots.observe(sitl)
+    try:
+        heartbeat = client.wait("HEARTBEAT", timeout=5.0)
+        assert not heartbeat.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+    finally:
+        client.close()
+
+
+def test_killed_controller_leaves_it_level_holding_altitude(sitl, tmp_path):
+    """GUID_TIMEOUT (3 s): ArduPilot levels and holds altitude in GUIDED_NOGPS, armed, until
+    someone lands it; it is not lost."""
+    proc = autopilots.fly(sitl, tmp_path, "--trajectory", "hover", "--duration", "60")
+    deadline = time.monotonic() + FLIGHT_TIMEOUT_S
+    while not autopilots.hovering(tmp_path / "flight.csv"):
+        assert proc.poll() is None, proc.communicate()[1]
+        assert time.monotonic() < deadline, "never hovered"
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate()
+    client = autopilots.observe(sitl)
+    try:
+        client.wait("HEARTBEAT", timeout=5.0)
+        messages = client.collect(6.0)  # past GUID_TIMEOUT and the ~0.5 s it takes to level
+        heartbeats = [m for m in messages if m.get_type() == "HEARTBEAT"]
+        assert heartbeats and all(
+            m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED and m.custom_mode == GUIDED_NOGPS
+            for m in heartbeats
+        )
+        positions = [m for m in messages if m.get_type() == "LOCAL_POSITION_NED"]
+        assert positions, "no LOCAL_POSITION_NED after the kill"
+        altitudes = np.array([-m.z for m in positions])
+        assert altitudes.min() > 0.6 and altitudes.max() < 1.4  # held near the 1 m hover
+        level = [m for m in messages if m.get_type() == "ATTITUDE"][-20:]
+        assert max(math.degrees(max(abs(m.roll), abs(m.pitch))) for m in level) < 2.0
+        ack = client.command(mavlink2.MAV_CMD_DO_SET_MODE, 1, 9)  # LAND
+        assert ack.result == mavlink2.MAV_RESULT_ACCEPTED
+        client.wait(
+            "HEARTBEAT",
+            lambda m: not m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED,
+            timeout=20.0,  # measured: 0.5 m/s from 1 m, disarmed 2.4 s after touchdown
+        )
+    finally:
+        client.close()
