@@ -51,7 +51,7 @@ def test_demo_flight_lands_itself(sitl, tmp_path):
     assert "mavquad: the autopilot landed and disarmed the vehicle" in err.splitlines()
     assert "refused" not in err
     flight = autopilots.metrics(tmp_path)["flight"]
-    assert flight["rmse_m"] < 0.3, out  # measured 0.10 m
+    assert flight["rmse_m"] < 0.22, out  # measured 0.074 m (take-off, step, helix; rates)
     log = np.genfromtxt(tmp_path / "flight.csv", delimiter=",", names=True)
     assert log["z"].min() < -1.5  # the helix climbs from the 1 m take-off
     client = autopilots.observe(sitl)

@@ -58,6 +58,7 @@ class Sample:
     time_boot_ms: int
     arrival_s: float  # time.monotonic()
     seq: int  # counts completed samples from 1
+    reset: bool = False  # the first after the vehicle's estimator reset (a step, not motion)
 
 
 @dataclass(frozen=True)
@@ -181,12 +182,13 @@ class Telemetry:
             return
         position = np.array([msg.x, msg.y, msg.z])
         stamp = msg.time_usec // 1000
-        if self.reset_counter is not None and msg.reset_counter != self.reset_counter:
+        reset = self.reset_counter is not None and msg.reset_counter != self.reset_counter
+        if reset:
             step = np.linalg.norm(position - self.sample.state[:3]) if self.sample else 0.0
             self.resets.append(EstimatorReset(stamp, msg.reset_counter, float(step)))
         self.reset_counter = msg.reset_counter
         rates = [msg.rollspeed, msg.pitchspeed, msg.yawspeed]
-        self._complete(np.array([*position, roll, pitch, yaw, *velocity, *rates]), stamp)
+        self._complete(np.array([*position, roll, pitch, yaw, *velocity, *rates]), stamp, reset)
 
     def _note_interval(self, kind: str, last, msg) -> None:
         if last is not None and msg.time_boot_ms > last.time_boot_ms:
@@ -217,8 +219,9 @@ class Telemetry:
         )
         self._complete(state, max(att.time_boot_ms, pos.time_boot_ms))
 
-    def _complete(self, state: np.ndarray, stamp: int) -> None:
-        """The next sample: state, taken at the vehicle's time stamp (ms)."""
+    def _complete(self, state: np.ndarray, stamp: int, reset: bool = False) -> None:
+        """The next sample: state, taken at the vehicle's time stamp (ms); reset: the first
+        after an estimator reset."""
         seq = self.sample.seq + 1 if self.sample else 1
         now = self.clock()
         if self.sample is not None:
@@ -226,7 +229,7 @@ class Telemetry:
             self.restarts += restarted
             if restarted or self.stale(now):
                 self._transits_s.clear()  # after a pause the vehicle's clock may have moved
-        self.sample = Sample(state, stamp, now, seq)
+        self.sample = Sample(state, stamp, now, seq, reset)
         self._transits_s.append(now - stamp / 1e3)
         self._new_sample.set()
 

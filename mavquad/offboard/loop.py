@@ -10,7 +10,8 @@ setpoint answers a sample one solve old, not up to a period), or a little after 
 none came.  A tick that runs a period past its window's end skips the ticks it missed (the
 estimator predicts through them) and counts them as missed deadlines; so does a tick whose setpoint
 leaves after the next tick was due.  Lockstep (PROTOCOL.md): one tick per telemetry sample, at
-the vehicle's time, which the setpoint echoes.
+the vehicle's time, which the setpoint echoes.  A sample right after the vehicle's estimator
+reset (`Sample.reset`) restarts the estimator there: its step is no motion to fuse.
 
 Until `start` the loop holds the plan's first sample (at rest where the vehicle is) and logs
 nothing; `start` re-initializes the estimator at the latest measurement and starts the plan's
@@ -284,6 +285,8 @@ class ControlLoop:
             warn(f"telemetry back after a {gap_s:.2f} s gap: estimator re-initialized")
             self._restart_estimator(sample)
             self._stale_since, self.recovered_s = None, sample.arrival_s
+        if sample.reset and sample.seq != self._seq:  # the vehicle's estimator reset: its
+            self._restart_estimator(sample)  # position stepped, the vehicle did not move
         fresh = sample.seq != self._seq
         self._seq = sample.seq
         self._sample_k = min(self._taken_at(sample), self._k)  # not after now, whatever delay_s
