@@ -16,10 +16,15 @@ def pytest_configure(config):
 
 
 def pytest_collection_finish(session):
-    """Boot the SITLs the selected tests fly now: their 30-45 s boots overlap other tests."""
+    """Boot the SITLs the selected autopilot tests fly now: their 30-45 s boots overlap the
+    other tests."""
     if session.config.option.collectonly:
         return
-    wanted = {_MODULES.get(item.path.name) for item in session.items}
+    wanted = {
+        _MODULES.get(item.path.name)
+        for item in session.items
+        if item.get_closest_marker("autopilot") is not None
+    }
     for name in sorted(wanted - {None}):
         autopilots.start_early(name)
 

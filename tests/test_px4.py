@@ -3,12 +3,15 @@ range finder (tests/autopilots.py PX4_OVERRIDES).
 
 One SITL boot serves the module: a demo flight (take-off, step, helix, AUTO.LAND, which
 disarms by itself) and a flight whose controller is killed in the air (COM_OF_LOSS_T: PX4
-fails safe and lands by itself).
+fails safe and lands by itself).  Before them, without a SITL: what telemetry makes of the
+messages PX4 sends (ODOMETRY, its reset counter, bit-cast integer parameters, pre-arm health).
 """
 
 from __future__ import annotations
 
+import math
 import signal
+import struct
 import time
 
 import autopilots
@@ -17,14 +20,117 @@ import pytest
 from autopilots import PX4
 from pymavlink.dialects.v20 import common as mavlink2
 
-pytestmark = [
-    pytest.mark.autopilot,
-    pytest.mark.slow,
-    pytest.mark.skipif(PX4.folder() is None, reason=PX4.skip_reason()),
-]
+from mavquad.core.frames import quaternion_from_euler
+from mavquad.mavlink.telemetry import Telemetry
+
+flies_px4 = pytest.mark.skipif(PX4.folder() is None, reason=PX4.skip_reason())
 FLIGHT_TIMEOUT_S = 240.0  # readiness: ~25 s after the boot, 5-15 s again after a landing
 OFFBOARD = 6 << 16  # HEARTBEAT custom_mode, main mode 6
 _ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+def from_px4(msg):
+    """msg as received from PX4 instance 2's autopilot: packed and parsed, with its ids."""
+    return mavlink2.MAVLink(None, 9, 9).decode(
+        bytearray(msg.pack(mavlink2.MAVLink(None, PX4.system_id, 1)))
+    )
+
+
+def odometry(time_ms, xyz, euler, velocity, child_frame, reset_counter=3):
+    return from_px4(
+        mavlink2.MAVLink_odometry_message(
+            time_ms * 1000,
+            mavlink2.MAV_FRAME_LOCAL_NED,
+            child_frame,
+            *xyz,
+            quaternion_from_euler(*euler),
+            *velocity,
+            0.1,
+            0.2,
+            0.3,
+            [math.nan] * 21,
+            [math.nan] * 21,
+            reset_counter,
+            mavlink2.MAV_ESTIMATOR_TYPE_AUTOPILOT,
+            0,
+        )
+    )
+
+
+def px4_telemetry() -> Telemetry:
+    telemetry = Telemetry(PX4.system_id)
+    telemetry.odometry = telemetry.params_bytewise = True
+    return telemetry
+
+
+def test_odometry_is_a_sample_with_ned_velocity():
+    telemetry = px4_telemetry()
+    ned = mavlink2.MAV_FRAME_LOCAL_NED
+    telemetry.handle(odometry(1000, (1.0, 2.0, -3.0), (0.1, -0.2, 1.5), (0.4, 0.5, 0.6), ned))
+    state = telemetry.sample.state
+    assert state[:6] == pytest.approx([1.0, 2.0, -3.0, 0.1, -0.2, 1.5], abs=1e-6)
+    assert state[6:] == pytest.approx([0.4, 0.5, 0.6, 0.1, 0.2, 0.3], abs=1e-6)
+    assert telemetry.sample.time_boot_ms == 1000
+    # body FRD velocity is turned to NED: facing east, forward is east
+    body = mavlink2.MAV_FRAME_BODY_FRD
+    telemetry.handle(odometry(1020, (1.0, 2.0, -3.0), (0.0, 0.0, math.pi / 2), (1.0, 0, 0), body))
+    assert telemetry.sample.state[6:9] == pytest.approx([0.0, 1.0, 0.0], abs=1e-6)
+
+
+def test_attitude_and_position_are_ignored_when_odometry_is_the_source():
+    telemetry = px4_telemetry()
+    telemetry.handle(from_px4(mavlink2.MAVLink_attitude_message(1000, 0.1, 0.2, 0.3, 0, 0, 0)))
+    telemetry.handle(from_px4(mavlink2.MAVLink_local_position_ned_message(1000, 1, 2, 3, 0, 0, 0)))
+    assert telemetry.sample is None
+
+
+def test_a_reset_counter_change_marks_the_sample_and_is_kept_with_its_step():
+    telemetry = px4_telemetry()
+    ned = mavlink2.MAV_FRAME_LOCAL_NED
+    telemetry.handle(odometry(1000, (0.0, 0.0, -1.0), (0, 0, 0), (0, 0, 0), ned, reset_counter=7))
+    telemetry.handle(odometry(1020, (0.0, 0.0, -1.0), (0, 0, 0), (0, 0, 0), ned, reset_counter=7))
+    assert not telemetry.sample.reset and telemetry.resets == []
+    telemetry.handle(odometry(1040, (0.3, 0.4, -1.0), (0, 0, 0), (0, 0, 0), ned, reset_counter=8))
+    assert telemetry.sample.reset
+    [reset] = telemetry.resets
+    assert (reset.time_boot_ms, reset.counter) == (1040, 8)
+    assert reset.step_m == pytest.approx(0.5)
+    telemetry.handle(odometry(1060, (0.3, 0.4, -1.0), (0, 0, 0), (0, 0, 0), ned, reset_counter=8))
+    assert not telemetry.sample.reset and len(telemetry.resets) == 1
+
+
+def test_integer_parameters_are_bit_cast_by_px4_not_by_ardupilot():
+    bits = struct.unpack("<f", struct.pack("<i", 454671160))[0]  # SIH_LOC_LAT0 as PX4 sends it
+    message = mavlink2.MAVLink_param_value_message(
+        b"SIH_LOC_LAT0", bits, mavlink2.MAV_PARAM_TYPE_INT32, 900, 1
+    )
+    telemetry = px4_telemetry()
+    telemetry.handle(from_px4(message))
+    assert telemetry.parameters["SIH_LOC_LAT0"] == 454671160
+    telemetry.params_bytewise = False  # ArduPilot sends the value as a float
+    telemetry.handle(from_px4(message))
+    assert telemetry.parameters["SIH_LOC_LAT0"] == pytest.approx(bits)
+    float_message = mavlink2.MAVLink_param_value_message(
+        b"MC_ROLL_P", 6.5, mavlink2.MAV_PARAM_TYPE_REAL32, 900, 2
+    )
+    telemetry.params_bytewise = True
+    telemetry.handle(from_px4(float_message))
+    assert telemetry.parameters["MC_ROLL_P"] == 6.5
+
+
+def test_prearm_readiness_is_the_sys_status_health_bit():
+    telemetry = px4_telemetry()
+    assert telemetry.prearm_ok is None
+
+    def sys_status(health):
+        return from_px4(
+            mavlink2.MAVLink_sys_status_message(0, 0, health, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+        )
+
+    telemetry.handle(sys_status(0x2220803F))  # measured on PX4 before readiness
+    assert telemetry.prearm_ok is False
+    telemetry.handle(sys_status(0x3220803F))  # and after
+    assert telemetry.prearm_ok is True
 
 
 @pytest.fixture(scope="module")
@@ -43,6 +149,9 @@ def heartbeat(client, condition=lambda m: True, timeout: float = 5.0):
     )
 
 
+@pytest.mark.autopilot
+@pytest.mark.slow
+@flies_px4
 def test_demo_flight_lands_itself(sitl, tmp_path):
     proc = autopilots.fly(sitl, tmp_path, "--trajectory", "demo")
     code, out, err = autopilots.finish(proc, FLIGHT_TIMEOUT_S)
@@ -61,6 +170,9 @@ def test_demo_flight_lands_itself(sitl, tmp_path):
         client.close()
 
 
+@pytest.mark.autopilot
+@pytest.mark.slow
+@flies_px4
 def test_killed_controller_fails_safe_and_lands(sitl, tmp_path):
     """No setpoint for COM_OF_LOSS_T (1 s): PX4 leaves OFFBOARD, descends, lands and disarms."""
     proc = autopilots.fly(sitl, tmp_path, "--trajectory", "hover", "--duration", "60")
