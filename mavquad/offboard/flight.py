@@ -616,8 +616,8 @@ class Flight:
         if await self._autopilot_lands("landing"):
             return 0
         raise FlightError(
-            f"the vehicle is still armed {AUTOPILOT_LAND_TIMEOUT_S:g} s after its "
-            f"{self.autopilot.land_name}",
+            f"the autopilot's {self.autopilot.land_name} did not land and disarm the vehicle "
+            f"(waited up to {AUTOPILOT_LAND_TIMEOUT_S:g} s)",
             hand_back=False,
         )
 
@@ -684,10 +684,13 @@ class Flight:
 
     async def _autopilot_lands(self, why: str, timeout_s: float = AUTOPILOT_LAND_TIMEOUT_S):
         """Switch to the autopilot's LAND and wait for it to disarm the vehicle by itself; on
-        the ground but still armed after timeout_s, disarm.  True once disarmed."""
+        the ground but still armed after timeout_s, disarm.  True once disarmed, False at once
+        if LAND is refused."""
         ap, telemetry = self.autopilot, self.telemetry
         result = await self._set_mode_once(ap.land_params)
         warn(f"{why}: {ap.land_name}: {result_name(result)}")
+        if result != mavlink2.MAV_RESULT_ACCEPTED and telemetry.armed:
+            return False
         deadline = time.monotonic() + timeout_s
         while telemetry.armed and time.monotonic() < deadline:
             await asyncio.sleep(SUPERVISOR_PERIOD_S)
