@@ -130,6 +130,7 @@ def read_tlog(path: Path, kind) -> dict:
             rows["truth"].append((msg._timestamp, msg))
         else:
             rows["estimate"].append((msg._timestamp, np.array([msg.x, msg.y, msg.z])))
+    log.close()
     return rows
 
 
@@ -250,13 +251,15 @@ class OwnFlight:
                 self.truths.append((now, msg))
 
     def command(self, command: int, *params) -> int:
+        """COMMAND_LONG, sent up to three times; its result (-1: never answered)."""
         padded = [*map(float, params), *[0.0] * (7 - len(params))]
-        self.conn.mav.command_long_send(self.kind.system_id, 1, command, 0, *padded)
-        deadline = time.monotonic() + 3.0
-        while time.monotonic() < deadline:
-            msg = self.conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.1)
-            if msg is not None and msg.command == command:
-                return msg.result
+        for _ in range(3):
+            self.conn.mav.command_long_send(self.kind.system_id, 1, command, 0, *padded)
+            deadline = time.monotonic() + 1.0
+            while time.monotonic() < deadline:
+                msg = self.conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.1)
+                if msg is not None and msg.command == command:
+                    return msg.result
         return -1
 
     def setpoint(self, sample, index: int, plan_t: float) -> None:
@@ -291,6 +294,8 @@ class OwnFlight:
 
     def fly(self) -> dict:
         kind = self.kind
+        # udpin: nothing can be sent before the vehicle's first packet tells where it is
+        self.wait(lambda: self.heartbeat is not None, 10.0, "a heartbeat")
         for message, hz in (("LOCAL_POSITION_NED", 50.0), ("SYS_STATUS", 5.0)):
             self.command(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, message_id(message), 1e6 / hz)
         self.wait(lambda: self.estimates and self.heartbeat, 60.0, "position")

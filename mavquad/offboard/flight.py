@@ -86,8 +86,8 @@ STREAM_ACK_TIMEOUT_S = 1.0  # SET_MESSAGE_INTERVAL is only a request: no ACK is 
 PARAM_TIMEOUT_S = 1.0  # for the parameters asked for; those untold take their defaults
 READY_TIMEOUT_S = 120.0  # for position and pre-arm readiness (ArduPilot SITL: ~42 s, PX4 ~35 s)
 READY_REPORT_S = 5.0  # progress on stderr this often while waiting
-RATE_CHECK_S = 1.0  # samples counted this long once ready ...
-RATE_SHARE_MIN = 0.8  # ... below this share of the loop rate is warned about
+RATE_SHARE_MIN = 0.8  # samples/s (counted while setpoints stream before arming) below this
+# share of the loop rate are warned about
 AUTOPILOT_LAND_TIMEOUT_S = 40.0  # for its LAND to disarm (PX4 SIH from 1 m: ~10 s)
 LANDED_TIMEOUT_S = 5.0  # after the landing reference ends, disarm even without touchdown
 LIFTOFF_M = 0.05  # above home: airborne (when the vehicle does not say so)
@@ -307,8 +307,6 @@ class Flight:
         # run long on the ground, through the estimator's jumps, starts its flight badly
         in_our_mode = self.telemetry.heartbeat.custom_mode == ap.custom_mode
         await self._before_take_off(self._wait_ready(prearm=not in_our_mode))
-        if not args.lockstep:
-            await self._before_take_off(self._check_rate())
         if ap.required_bits is not None:
             await self._before_take_off(self._require_bits(*ap.required_bits))
         self._tell_resets()  # those on the ground so far: the plan's origin is taken after them
@@ -372,11 +370,11 @@ class Flight:
                 warn(f"waiting for the vehicle's {awaited}: {waited_s:.0f} s of {limit}")
             await asyncio.sleep(SUPERVISOR_PERIOD_S)
 
-    async def _check_rate(self) -> None:
-        """Count the samples of RATE_CHECK_S; warn if far below the loop rate asked for."""
-        first = self.telemetry.sample.seq
-        await asyncio.sleep(RATE_CHECK_S)
-        rate_hz = (self.telemetry.sample.seq - first) / RATE_CHECK_S
+    def _check_rate(self, since: tuple[float, int]) -> None:
+        """Samples per second since (time.monotonic(), seq): warn if far below the loop rate
+        asked for."""
+        since_s, first = since
+        rate_hz = (self.telemetry.sample.seq - first) / (time.monotonic() - since_s)
         if rate_hz < RATE_SHARE_MIN * self.config.rate_hz:
             warn(
                 f"the vehicle sends {rate_hz:.0f} samples/s, not the {self.config.rate_hz:g} asked"
@@ -461,7 +459,10 @@ class Flight:
         there, so the time on the ground winds nothing up.  A signal meanwhile lands once
         airborne."""
         ticks = math.ceil(PRESTREAM_S * self.config.rate_hz)
+        since = time.monotonic(), self.telemetry.sample.seq
         await self._before_take_off(self._until(lambda: self.loop.sent >= ticks))
+        if not self.args.lockstep:  # in lockstep the loop's rate is the vehicle's
+            self._check_rate(since)
         await self._before_take_off(self._wait_ready(prearm=True))
         if not self.autopilot.arm_first:
             await self._set_mode()
