@@ -6,9 +6,9 @@ for its samples (ATTITUDE and LOCAL_POSITION_NED, or ODOMETRY) at the loop rate,
 -> wait, with progress on stderr, for its position estimate and pre-arm readiness, then check
 the sample rate it streams -> check the parameters the offboard mode needs (ArduPilot
 GUID_OPTIONS bit 3; `--set-guid-options` sets it) -> start the control loop holding where the
-vehicle is (`mavquad.offboard.loop`) -> after 1 s of setpoints (and its pre-arm readiness,
-SYS_STATUS) switch to the offboard mode (retrying with backoff) and arm, in the order the
-autopilot wants -> wait its spool-up (ArduPilot: arming delay) -> take home (the plan's origin)
+vehicle is (`mavquad.offboard.loop`) -> after 1 s of setpoints switch to the offboard mode
+(retrying with backoff) and arm once it is ready (SYS_STATUS), in the order the autopilot
+wants -> wait its spool-up (ArduPilot: arming delay) -> take home (the plan's origin)
 from the latest sample at take-off, after any estimator reset or jump on the ground, and
 restart the estimator there -> fly the mission (take-off, the named pattern, landing, all
 relative to home) -> the generic autopilot: detect touchdown, disarm; PX4 and ArduPilot: once
@@ -303,10 +303,13 @@ class Flight:
             if result != mavlink2.MAV_RESULT_ACCEPTED:
                 name = mavlink2.mavlink_map[message_id].msgname
                 warn(f"the vehicle did not accept streaming {name}: {result_name(result)}")
-        # ready before the loop starts, unless ready only on setpoints (`_wait_ready`): a loop
-        # run long on the ground, through the estimator's jumps, starts its flight badly
-        in_our_mode = self.telemetry.heartbeat.custom_mode == ap.custom_mode
-        await self._before_take_off(self._wait_ready(prearm=not in_our_mode))
+        # ready before the loop starts (a loop run long on the ground, through the estimator's
+        # jumps at boot, starts its flight badly), unless it cannot be in the mode it is in
+        # (`_wait_ready`): then once in our mode, before arming
+        mode = self.telemetry.heartbeat.custom_mode
+        await self._before_take_off(
+            self._wait_ready(prearm=mode not in (ap.custom_mode, ap.land_custom_mode))
+        )
         if ap.required_bits is not None:
             await self._before_take_off(self._require_bits(*ap.required_bits))
         self._tell_resets()  # those on the ground so far: the plan's origin is taken after them
@@ -345,9 +348,8 @@ class Flight:
     async def _wait_ready(self, prearm: bool) -> None:
         """Wait for a position estimate (fresh samples) and, with prearm, the autopilot's
         pre-arm readiness if it reports one; say on stderr what is awaited every READY_REPORT_S.
-        PX4 judges readiness in its current mode: disarmed in OFFBOARD (where its last flight
-        may have left it) it is ready only while setpoints stream, so then that waits until
-        they do."""
+        PX4 judges readiness in its current mode: disarmed in AUTO.LAND or in OFFBOARD (where
+        its last flight may have left it) it is never ready, or only while setpoints stream."""
         telemetry, ap = self.telemetry, self.autopilot
         started = reported = time.monotonic()
         samples = "ODOMETRY" if ap.odometry else "ATTITUDE and LOCAL_POSITION_NED"
@@ -463,9 +465,9 @@ class Flight:
         await self._before_take_off(self._until(lambda: self.loop.sent >= ticks))
         if not self.args.lockstep:  # in lockstep the loop's rate is the vehicle's
             self._check_rate(since)
-        await self._before_take_off(self._wait_ready(prearm=True))
         if not self.autopilot.arm_first:
             await self._set_mode()
+        await self._before_take_off(self._wait_ready(prearm=True))
         await self._arm()
         if self.autopilot.arm_first:
             try:

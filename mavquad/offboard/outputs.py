@@ -95,6 +95,7 @@ class Autopilot:
     hold_params: tuple[float, float]  # DO_SET_MODE param2, param3
     land_name: str  # and its own landing, which disarms at touchdown
     land_params: tuple[float, float]
+    land_custom_mode: int  # HEARTBEAT custom_mode in that mode
     odometry: bool = False  # samples from ODOMETRY (else ATTITUDE + LOCAL_POSITION_NED)
     prearm_check: bool = False  # wait for SYS_STATUS pre-arm health before arming
     spool_s: float = 0.0  # after arming, before the plan's clock starts: arming delay, spool-up
@@ -118,6 +119,7 @@ AUTOPILOTS = {
         (2, 0),
         "LAND",
         (3, 0),
+        3,
     ),
     mavlink2.MAV_AUTOPILOT_PX4: Autopilot(
         "px4",
@@ -131,6 +133,7 @@ AUTOPILOTS = {
         (4, 3),
         "AUTO.LAND",
         (4, 6),
+        6 << 24 | 4 << 16,
         odometry=True,  # ATTITUDE only streams once EKF2 fuses GPS; ODOMETRY all along
         prearm_check=True,
         spool_s=0.2,  # its motors answer the first thrust at once (lift-off 0.4-0.8 s)
@@ -153,6 +156,7 @@ AUTOPILOTS = {
         (5, 0),
         "LAND",
         (9, 0),
+        9,
         prearm_check=True,
         spool_s=2.6,  # ARMING_DELAY 2 s, then MOT_SPOOL_TIME 0.5 s once thrust is positive
         lands_itself=True,  # LAND disarms ~2.4 s after touchdown; a disarm in flight FAILS
