@@ -77,11 +77,24 @@ def test_odometry_is_a_sample_with_ned_velocity():
     assert telemetry.sample.state[6:9] == pytest.approx([0.0, 1.0, 0.0], abs=1e-6)
 
 
-def test_attitude_and_position_are_ignored_when_odometry_is_the_source():
+def test_attitude_and_position_pair_until_the_first_odometry():
+    """mavquad-sitl's px4 profile sends no ODOMETRY: its pairs are the samples; PX4's ODOMETRY,
+    once it came, is the only source."""
     telemetry = px4_telemetry()
-    telemetry.handle(from_px4(mavlink2.MAVLink_attitude_message(1000, 0.1, 0.2, 0.3, 0, 0, 0)))
-    telemetry.handle(from_px4(mavlink2.MAVLink_local_position_ned_message(1000, 1, 2, 3, 0, 0, 0)))
-    assert telemetry.sample is None
+
+    def pair(ms):
+        telemetry.handle(from_px4(mavlink2.MAVLink_attitude_message(ms, 0.1, 0.2, 0.3, 0, 0, 0)))
+        telemetry.handle(
+            from_px4(mavlink2.MAVLink_local_position_ned_message(ms, 1, 2, 3, 0, 0, 0))
+        )
+
+    pair(1000)
+    assert telemetry.sample.seq == 1 and telemetry.sample.state[0] == 1.0
+    ned = mavlink2.MAV_FRAME_LOCAL_NED
+    telemetry.handle(odometry(1010, (5.0, 0.0, -1.0), (0, 0, 0), (0, 0, 0), ned))
+    assert telemetry.sample.seq == 2 and telemetry.sample.state[0] == 5.0
+    pair(1020)
+    assert telemetry.sample.seq == 2
 
 
 def test_a_reset_counter_change_marks_the_sample_and_is_kept_with_its_step():
@@ -120,7 +133,7 @@ def test_integer_parameters_are_bit_cast_by_px4_not_by_ardupilot():
 
 def test_prearm_readiness_is_the_sys_status_health_bit():
     telemetry = px4_telemetry()
-    assert telemetry.prearm_ok is None
+    assert not telemetry.ready_to_arm
 
     def sys_status(health):
         return from_px4(
@@ -128,9 +141,22 @@ def test_prearm_readiness_is_the_sys_status_health_bit():
         )
 
     telemetry.handle(sys_status(0x2220803F))  # measured on PX4 before readiness
-    assert telemetry.prearm_ok is False
+    assert not telemetry.ready_to_arm
     telemetry.handle(sys_status(0x3220803F))  # and after
-    assert telemetry.prearm_ok is True
+    assert telemetry.ready_to_arm
+
+
+def test_without_the_prearm_bit_a_standby_heartbeat_is_ready_unless_the_bit_is_present():
+    telemetry = px4_telemetry()
+    standby = mavlink2.MAVLink_heartbeat_message(
+        mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4, 1, 0, mavlink2.MAV_STATE_STANDBY, 3
+    )
+    telemetry.handle(from_px4(standby))
+    assert telemetry.ready_to_arm  # mavquad-sitl: no pre-arm bit, STANDBY when disarmed
+    prearm = mavlink2.MAV_SYS_STATUS_PREARM_CHECK
+    # ArduPilot marks the bit present: STANDBY from 3 s, arming refused until the bit at 23.5 s
+    telemetry.handle(from_px4(mavlink2.MAVLink_sys_status_message(prearm, prearm, 0, *[0] * 10)))
+    assert not telemetry.ready_to_arm
 
 
 @pytest.fixture(scope="module")

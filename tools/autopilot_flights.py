@@ -188,7 +188,8 @@ def fly_mavquad(sitl, controller: str, output: str, folder: Path) -> dict:
     )
     code, out, err = autopilots.finish(proc, FLIGHT_TIMEOUT_S)
     if code != 0:
-        return {"exit": code, "error": err.strip().splitlines()[-1:]}
+        errors = [line for line in err.splitlines() if "error:" in line]
+        return {"exit": code, "error": errors or err.strip().splitlines()[-1:]}
     return measure_mavquad(kind, folder)
 
 

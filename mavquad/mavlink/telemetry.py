@@ -8,8 +8,9 @@ them together) or when each has been renewed since the last sample, closer in ti
 the faster stream's period (at least PAIR_TOLERANCE_MS; PX4 stamps them apart); of two renewed
 further apart the older waits for a newer partner, so a lost message never pairs its partner
 with a state a period later.  With `odometry` set (PX4: ATTITUDE only streams once EKF2 uses
-GPS) each ODOMETRY is a sample by itself: local NED pose, velocity (NED or body FRD, rotated to
-NED) and body rates; its reset_counter changes are kept in `resets` with the step they made.
+GPS) each ODOMETRY, from the first on, is a sample by itself: local NED pose, velocity (NED
+or body FRD, rotated to NED) and body rates; its reset_counter changes are kept in `resets`
+with the step they made.
 It also keeps the autopilot's HEARTBEAT, pre-arm health (SYS_STATUS) and landed state, passes
 its STATUSTEXTs on, decodes PARAM_VALUE (PX4 sends integers bit-cast: `params_bytewise`), hands
 COMMAND_ACKs to waiters, and times TIMESYNC round trips (answers to `timesync_request`, ts1
@@ -98,9 +99,10 @@ class Telemetry:
         self.parameters: dict[str, float] = {}  # PARAM_VALUE answers, by name
         self._new_parameter = asyncio.Event()
         self.restarts = 0  # times time_boot_ms went back by more than RESTART_BACKSTEP_MS
-        self.odometry = False  # samples from ODOMETRY instead of ATTITUDE + LOCAL_POSITION_NED
+        self.odometry = False  # samples from ODOMETRY, once one came, not ATTITUDE + LOCAL_...
+        self.odometry_seen = False  # an ODOMETRY came (with odometry set)
         self.params_bytewise = False  # integer PARAM_VALUEs are bit-cast into the float (PX4)
-        self.prearm_ok: bool | None = None  # SYS_STATUS pre-arm health; None: never told
+        self._prearm_healthy = self._prearm_present = False  # SYS_STATUS pre-arm bit
         self.reset_counter: int | None = None  # ODOMETRY's, latest
         self.resets: list[EstimatorReset] = []
 
@@ -134,14 +136,16 @@ class Telemetry:
                 self._new_heartbeat.set()
         elif kind == "ODOMETRY":
             if self.odometry:
+                self.odometry_seen = True
                 self._odometry(msg)
         elif kind == "SYS_STATUS":
-            self.prearm_ok = bool(msg.onboard_control_sensors_health & PREARM_HEALTHY)
-        elif kind == "ATTITUDE" and not self.odometry:
+            self._prearm_healthy = bool(msg.onboard_control_sensors_health & PREARM_HEALTHY)
+            self._prearm_present = bool(msg.onboard_control_sensors_present & PREARM_HEALTHY)
+        elif kind == "ATTITUDE" and not self.odometry_seen:
             self._note_interval(kind, self._attitude, msg)
             self._attitude, self._fresh_attitude = msg, True
             self._pair()
-        elif kind == "LOCAL_POSITION_NED" and not self.odometry:
+        elif kind == "LOCAL_POSITION_NED" and not self.odometry_seen:
             self._note_interval(kind, self._position, msg)
             self._position, self._fresh_position = msg, True
             self._pair()
@@ -161,6 +165,18 @@ class Telemetry:
             ours = msg.target_component in (0, self.own_component)  # 0: before MAVLink 2
             if ours and waiter is not None and not waiter.done():
                 waiter.set_result(msg)
+
+    @property
+    def ready_to_arm(self) -> bool:
+        """SYS_STATUS's pre-arm health bit, where the vehicle marks it present (ArduPilot);
+        else that bit or a HEARTBEAT in STANDBY (PX4 sets both together, mavquad-sitl only
+        the state)."""
+        if self._prearm_present or self._prearm_healthy:
+            return self._prearm_healthy
+        return (
+            self.heartbeat is not None
+            and self.heartbeat.system_status == mavlink2.MAV_STATE_STANDBY
+        )
 
     def _param_value(self, msg) -> float:
         """The value of a PARAM_VALUE: its float, or the integer bit-cast into it (PX4)."""

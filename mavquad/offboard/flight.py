@@ -286,11 +286,7 @@ class Flight:
             streams.append((mavlink2.MAVLINK_MSG_ID_SYS_STATUS, status_us))
         if not args.lockstep:  # in lockstep the vehicle sends its samples every tick by itself
             interval_us = 1e6 / self.config.rate_hz
-            samples = (
-                [mavlink2.MAVLINK_MSG_ID_ODOMETRY]
-                if ap.odometry
-                else [mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED]
-            )
+            samples = [mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED]
             streams += [(message_id, interval_us) for message_id in samples]
         for message_id, interval in streams:
             result = await self._before_take_off(
@@ -303,6 +299,19 @@ class Flight:
             if result != mavlink2.MAV_RESULT_ACCEPTED:
                 name = mavlink2.mavlink_map[message_id].msgname
                 warn(f"the vehicle did not accept streaming {name}: {result_name(result)}")
+        if ap.odometry and not args.lockstep:  # PX4 streams it anyway (mavquad-sitl has none:
+            # unanswered here, its refusal would answer the next request instead)
+            self.link.send(
+                self.link.mav.command_long_encode(
+                    args.target_system,
+                    AUTOPILOT_COMPONENT,
+                    mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+                    0,
+                    mavlink2.MAVLINK_MSG_ID_ODOMETRY,
+                    1e6 / self.config.rate_hz,
+                    *[0.0] * 5,
+                )
+            )
         # ready before the loop starts (a loop run long on the ground, through the estimator's
         # jumps at boot, starts its flight badly), unless it cannot be in the mode it is in
         # (`_wait_ready`): then once in our mode, before arming
@@ -320,8 +329,12 @@ class Flight:
         self.config = config = replace(
             self.config,
             floor_altitude_m=-(self.home[2] + LANDING_BELOW_M),
-            noise=ap.noise or self.config.noise,
-            measured=ap.measured or self.config.measured,
+            # its estimator's own (ODOMETRY: PX4's EKF2), not mavquad-sitl's px4 profile
+            **(
+                {"noise": ap.noise, "measured": ap.measured}
+                if self.telemetry.odometry_seen and ap.noise is not None
+                else {}
+            ),
         )
         self.mission = mission(self.pattern, self.home, first.state[5], args.takeoff_altitude_m)
         attitude_p = args.attitude_p
@@ -352,12 +365,12 @@ class Flight:
         its last flight may have left it) it is never ready, or only while setpoints stream."""
         telemetry, ap = self.telemetry, self.autopilot
         started = reported = time.monotonic()
-        samples = "ODOMETRY" if ap.odometry else "ATTITUDE and LOCAL_POSITION_NED"
+        samples = ("ODOMETRY or " if ap.odometry else "") + "ATTITUDE and LOCAL_POSITION_NED"
         while True:
             now = time.monotonic()
             if telemetry.stale(now):
                 awaited = f"position estimate ({samples})"
-            elif prearm and ap.prearm_check and not telemetry.prearm_ok:
+            elif prearm and ap.prearm_check and not telemetry.ready_to_arm:
                 awaited = "pre-arm checks (SYS_STATUS)"
             else:
                 return
