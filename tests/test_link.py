@@ -441,7 +441,7 @@ def test_tlog_has_both_directions_and_no_key(tmp_path, monkeypatch):
         ("udpout:127.0.0.1:0", "expected udpout:HOST:PORT"),
         ("tcp:host:99999", "expected tcp:HOST:PORT"),
         ("tcpin::5760", "expected tcpin:HOST:PORT"),
-        ("zmq:1.2.3.4:5", "expected udpin:, udpout:, tcp: or tcpin:HOST:PORT"),
+        ("zmq:1.2.3.4:5", "expected udpin:, udp: (as udpin:), udpout:, tcp: or tcpin:HOST:PORT"),
         ("/dev/ttyUSB0,fast", "expected /dev/ttyX[,BAUD]"),
         ("serial:/dev/ttyUSB0:12345", "unsupported baud 12345"),
         ("/dev/does-not-exist", "cannot open /dev/does-not-exist: no such file or directory"),

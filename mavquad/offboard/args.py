@@ -155,6 +155,11 @@ def add_arguments(parser) -> None:
         help="fly without the flight-envelope guard (a diverging flight is not stopped)",
     )
     parser.add_argument(
+        "--set-guid-options",
+        action="store_true",
+        help="ArduPilot: set GUID_OPTIONS bit 3 (thrust is thrust) if clear (default: refuse)",
+    )
+    parser.add_argument(
         "--signing-key",
         help="MAVLink 2 signing key file (32 bytes or 64 hex digits, mode 600): sign all we "
         "send, drop unsigned or badly signed packets",
