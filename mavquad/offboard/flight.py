@@ -63,6 +63,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavquad.control.config import ControllerConfig
+from mavquad.core.frames import tilt_rad
 from mavquad.heap import freeze_heap
 from mavquad.mavlink.commands import command_long, result_name
 from mavquad.mavlink.link import MavLink
@@ -70,6 +71,7 @@ from mavquad.mavlink.telemetry import AUTOPILOT_COMPONENT, ONBOARD_COMPONENT, Te
 from mavquad.offboard.loop import FLIGHT_COLUMNS, ControlLoop, warn
 from mavquad.offboard.outputs import Autopilot, autopilot_for, make_output
 from mavquad.offboard.recorder import CsvRecorder
+from mavquad.offboard.status import Progress, StatusLine, StatusSnapshot
 from mavquad.planning.heading import turned_pattern
 from mavquad.planning.trajectories import (
     LANDING_BELOW_M,
@@ -86,7 +88,6 @@ ARM_TIMEOUT_S = 3.5  # 8 tries (0.25 s, then every 0.5 s): on a link losing 20 %
 STREAM_ACK_TIMEOUT_S = 1.0  # SET_MESSAGE_INTERVAL is only a request: no ACK is not an error
 PARAM_TIMEOUT_S = 1.0  # for the parameters asked for; those untold take their defaults
 READY_TIMEOUT_S = 120.0  # for position and pre-arm readiness (ArduPilot SITL: ~42 s, PX4 ~35 s)
-READY_REPORT_S = 5.0  # progress on stderr this often while waiting
 RATE_SHARE_MIN = 0.8  # samples/s (counted while setpoints stream before arming) below this
 # share of the loop rate are warned about
 AUTOPILOT_LAND_TIMEOUT_S = 40.0  # for its LAND to disarm (PX4 SIH from 1 m: ~10 s)
@@ -154,6 +155,9 @@ class Flight:
         self.outcome_reason: str | None = None
         self.ended_at_s: float | None = None  # flight time of the interruption, trip or error
         self.emergency_stop = False
+        quiet = getattr(args, "quiet", False)
+        self.status = StatusLine(quiet=quiet)  # the live line on stderr while flying
+        self.progress = Progress(quiet=quiet)  # a line now and then while waiting
         self._signalled = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
         self._loop_task: asyncio.Task | None = None
@@ -363,11 +367,11 @@ class Flight:
 
     async def _wait_ready(self, prearm: bool) -> None:
         """Wait for a position estimate (fresh samples) and, with prearm, the autopilot's
-        pre-arm readiness if it reports one; say on stderr what is awaited every READY_REPORT_S.
+        pre-arm readiness if it reports one; say on stderr what is awaited now and then (Progress).
         PX4 judges readiness in its current mode: disarmed in AUTO.LAND or in OFFBOARD (where
         its last flight may have left it) it is never ready, or only while setpoints stream."""
         telemetry, ap = self.telemetry, self.autopilot
-        started = reported = time.monotonic()
+        started = time.monotonic()
         samples = ("ODOMETRY or " if ap.odometry else "") + "ATTITUDE and LOCAL_POSITION_NED"
         while True:
             now = time.monotonic()
@@ -382,10 +386,7 @@ class Flight:
                 raise FlightError(
                     f"the vehicle's {awaited} did not come within {READY_TIMEOUT_S:g} s"
                 )
-            if now - reported >= READY_REPORT_S:
-                reported = now
-                limit = f"{READY_TIMEOUT_S:g} s"
-                warn(f"waiting for the vehicle's {awaited}: {waited_s:.0f} s of {limit}")
+            self.progress(f"the vehicle's {awaited}", waited_s, READY_TIMEOUT_S)
             await asyncio.sleep(SUPERVISOR_PERIOD_S)
 
     def _check_rate(self, since: tuple[float, int]) -> None:
@@ -729,9 +730,37 @@ class Flight:
             MODE_TIMEOUT_S,
         )
 
+    def _snapshot(self) -> StatusSnapshot:
+        """What the status line shows of the flight now."""
+        loop, telemetry, ap = self.loop, self.telemetry, self.autopilot
+        state = telemetry.sample.state
+        names = {ap.custom_mode: ap.mode_name, ap.land_custom_mode: ap.land_name}
+        custom_mode = telemetry.heartbeat.custom_mode if telemetry.heartbeat else None
+        stats = loop.stats
+        return StatusSnapshot(
+            phase=self._phase(),
+            mode=names.get(custom_mode, f"mode {custom_mode}"),
+            armed=telemetry.armed,
+            position_error_m=float(np.linalg.norm(state[:3] - loop.ref_state[:3])),
+            tilt_deg=math.degrees(tilt_rad(state[3], state[4])),
+            on_time_share=1.0 - stats.missed_deadlines / stats.ticks if stats.ticks else None,
+            link_share=1.0 - stats.safe_ticks / stats.ticks if stats.ticks else None,
+        )
+
+    def _phase(self) -> str:
+        """The mission segment the plan's clock is in (the landing after a replan)."""
+        plan, t_s = self.loop.plan.trajectory, self.loop.plan_time_s
+        phase = "before take-off"
+        for segment, start_s in zip(plan.segments, plan.start_s, strict=True):
+            if t_s >= start_s:
+                phase = segment.name or "pattern"
+        return phase
+
     async def _supervise(self) -> None:
         """Wait one supervisor period; raise what the control loop died of, if it did."""
         await asyncio.sleep(SUPERVISOR_PERIOD_S)
+        if self.loop.flying:
+            self.status.update(self._snapshot())
         if self.loop.trip is not None:
             raise GuardTripped(self.loop.trip)
         if self._loop_task.done():
@@ -743,6 +772,7 @@ class Flight:
             await self._supervise()
 
     async def _close(self) -> None:
+        self.status.end()
         if self.loop is not None:
             self.loop.stop()
         for task in self._tasks:

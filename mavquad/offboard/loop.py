@@ -55,6 +55,7 @@ from mavquad.guard import Guard
 from mavquad.mavlink.telemetry import STALE_S, Sample, Telemetry
 from mavquad.offboard.outputs import Output
 from mavquad.offboard.recorder import CsvRecorder
+from mavquad.offboard.status import end_status_line
 from mavquad.planning.flatness import flat_reference
 from mavquad.tick import TICK_STAGES, ControlTick, Plan
 
@@ -77,6 +78,7 @@ PHASE_GAIN = 0.05  # share of the phase error corrected per tick (a ~20-tick tim
 
 
 def warn(text: str) -> None:
+    end_status_line()
     print(f"mavquad: {text}", file=sys.stderr, flush=True)
 
 

@@ -61,6 +61,8 @@ class StatusLine:
         self.period_s = TTY_PERIOD_S if self.tty else PLAIN_PERIOD_S
         self._shown_s = -math.inf
         self._width = 0  # of the line on the terminal now (0: the cursor is at a line start)
+        global _active
+        _active = self
 
     def update(self, snapshot: StatusSnapshot) -> None:
         """Show snapshot if a period has passed since the last line shown."""
@@ -106,3 +108,12 @@ class Progress:
         self._next_s[what] = waited_s + PROGRESS_PERIOD_S
         stream = self.stream if self.stream is not None else sys.stderr
         print(progress_text(what, waited_s, timeout_s), file=stream, flush=True)
+
+
+_active: StatusLine | None = None  # the status line of this process, if one was made
+
+
+def end_status_line() -> None:
+    """Before a message on stderr: end the status line in place, if one is showing."""
+    if _active is not None:
+        _active.end()
