@@ -99,6 +99,8 @@ TIMESYNC_PERIOD_S = 1.0
 
 HOLD_S = 1.0  # hand-back: time in the autopilot's hold mode to brake, before its LAND
 HANDBACK_LAND_TIMEOUT_S = 60.0  # for the autopilot to land and disarm (PX4 SIH: ~20 s)
+HOVER_CHECK_S = 3.0  # flight time before the hover thrust is judged (the take-off is over)
+HOVER_MISMATCH_SHARE = 0.15  # of the weight held by the force estimate: the file is wrong
 FORCE_DISARM = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in the air
 
 
@@ -155,6 +157,7 @@ class Flight:
         self.outcome_reason: str | None = None
         self.ended_at_s: float | None = None  # flight time of the interruption, trip or error
         self.emergency_stop = False
+        self._hover_checked = False
         quiet = getattr(args, "quiet", False)
         self.status = StatusLine(quiet=quiet)  # the live line on stderr while flying
         self.progress = Progress(quiet=quiet)  # a line now and then while waiting
@@ -284,6 +287,7 @@ class Flight:
         ap = self.autopilot
         if self.output_name == "auto":
             self.output_name = ap.output
+        self._check_output(ap)
         self.telemetry.odometry, self.telemetry.params_bytewise = ap.odometry, ap.params_bytewise
         status_us = 1e6 / EXTENDED_SYS_STATE_HZ
         streams = [(mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, status_us)]
@@ -341,9 +345,7 @@ class Flight:
                 else {}
             ),
         )
-        heading = first.state[5]
-        pattern = turned_pattern(self.pattern, heading) if args.pattern_frame == "heading" else None
-        self.mission = mission(pattern or self.pattern, self.home, heading, args.takeoff_altitude_m)
+        self.mission = self._mission(first.state[5])
         attitude_p = args.attitude_p
         if self.output_name == "attitude" and attitude_p is None:
             attitude_p = await self._before_take_off(self._read_attitude_p())
@@ -364,6 +366,30 @@ class Flight:
         freeze_heap()
         self._loop_task = asyncio.create_task(self.loop.run())
         self._tasks.append(self._loop_task)
+
+    def _mission(self, heading_rad: float) -> Sequence:
+        """Take-off, the pattern (turned to the heading with --pattern-frame heading), landing,
+        from home."""
+        pattern = self.pattern
+        if self.args.pattern_frame == "heading":
+            pattern = turned_pattern(pattern, heading_rad)
+        return mission(pattern, self.home, heading_rad, self.args.takeoff_altitude_m)
+
+    def _check_output(self, ap: Autopilot) -> None:
+        """An output the autopilot ignores is refused now, not after the mode switch fails."""
+        if self.output_name == "actuator" and ap.name != "generic":
+            raise FlightError(
+                f"--output actuator: {ap.name} does not fly SET_ACTUATOR_CONTROL_TARGET: use "
+                "--output rates or --output attitude (or leave --output auto)",
+                EXIT_USAGE,
+            )
+        if self.output_name != "actuator" and ap.name == "generic":
+            raise FlightError(
+                f"--output {self.output_name}: a generic autopilot (mavquad-sitl --profile "
+                "generic) flies SET_ACTUATOR_CONTROL_TARGET only: use --output actuator (or "
+                "auto), or start mavquad-sitl --profile px4",
+                EXIT_USAGE,
+            )
 
     async def _wait_ready(self, prearm: bool) -> None:
         """Wait for a position estimate (fresh samples) and, with prearm, the autopilot's
@@ -482,6 +508,12 @@ class Flight:
         await self._before_take_off(self._until(lambda: self.loop.sent >= ticks))
         if not self.args.lockstep:  # in lockstep the loop's rate is the vehicle's
             self._check_rate(since)
+        elif self.loop.vehicle_skipped_ticks > self.loop.sent / 2:
+            raise FlightError(
+                "--lockstep: the vehicle's clock runs without waiting for our setpoints (it is "
+                "not in lockstep): drop --lockstep, or start mavquad-sitl --lockstep",
+                EXIT_USAGE,
+            )
         if not self.autopilot.arm_first:
             await self._set_mode()
         await self._before_take_off(self._wait_ready(prearm=True))
@@ -498,9 +530,7 @@ class Flight:
         self._tell_resets()
         sample = self.telemetry.sample
         self.home = sample.state[:3].copy()
-        self.mission = mission(
-            self.pattern, self.home, sample.state[5], self.args.takeoff_altitude_m
-        )
+        self.mission = self._mission(sample.state[5])
         self.loop.start()
         self.loop.replan(self.mission)
 
@@ -587,12 +617,29 @@ class Flight:
                 seen_in_mode, confirmed_s = True, telemetry.heartbeat_s
             self._tell_resets()
             self._note_liftoff()
+            self._check_hover_thrust()
             if self.autopilot.lands_itself and self._landing_started():
                 return await self._land_by_autopilot()
             if self._landing_at_ground() and self._touched_down():
                 break
         await self._disarm(force=False, patience_s=LANDED_TIMEOUT_S)
         return EXIT_INTERRUPTED if self.signals else 0
+
+    def _check_hover_thrust(self) -> None:
+        """Once, in flight: an external-force estimate that holds much of the weight says the
+        vehicle file's mass or thrust is wrong (so are the controller's gains): say so."""
+        loop = self.loop
+        if self._hover_checked or loop.flight_time_s < HOVER_CHECK_S:
+            return
+        self._hover_checked = True
+        share = float(loop.force_ned[2]) / self.vehicle.weight_n  # + down: heavier than filed
+        if abs(share) > HOVER_MISMATCH_SHARE:
+            more = "more" if share > 0 else "less"
+            warn(
+                f"the vehicle needs {abs(share) * 100:.0f} % {more} thrust to hover than "
+                f"--vehicle {self.vehicle.name} says: fly it with the file "
+                f"`mavquad identify {self.log_dir} --out FILE.toml` writes"
+            )
 
     def _in_mode(self) -> bool:
         """The latest HEARTBEAT shows the vehicle armed in our offboard mode."""

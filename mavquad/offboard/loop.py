@@ -134,6 +134,7 @@ class ControlLoop:
             self.guard = Guard(config.guard, math.radians(config.tilt_max_deg), self.period_s)
         self.tick = ControlTick(controller, self.estimator, plan, None)  # guarded from `start`
         self.trip: str | None = None  # the guard's reason, once it tripped
+        self.vehicle_skipped_ticks = 0  # lockstep: ticks the vehicle ran without our setpoint
         self._force = np.zeros(3)
         self._k = -1
         self._first_tick = 0  # of the flight, set by `start`
@@ -190,6 +191,11 @@ class ControlLoop:
     def flight_time_s(self) -> float:
         """Time since `start`, on the loop's clock (the vehicle's, in lockstep)."""
         return (self._k - self._first_tick) * self.period_s
+
+    @property
+    def force_ned(self) -> np.ndarray:
+        """The external-force estimate of the latest tick (N, NED)."""
+        return self._force
 
     @property
     def position(self) -> np.ndarray:
@@ -279,6 +285,8 @@ class ControlLoop:
                 warn(f"the vehicle's ticks are not {period_ms:g} ms apart: give it this --rate-hz")
             if k <= self._k:
                 continue  # a sample of a tick already answered
+            if self._k >= 0:  # a vehicle in lockstep skips none: it waits for each setpoint
+                self.vehicle_skipped_ticks += max(0, k - self._k - 1)
             self._k = k  # ticks the vehicle skipped are no deadlines missed: it waits for us
             self._tick(now, now - sample.arrival_s, sample.time_boot_ms * 1000)
 
