@@ -37,7 +37,8 @@ import autopilots  # noqa: E402
 from mavquad.analysis.metrics import flight_metrics  # noqa: E402
 from mavquad.control.config import ControllerConfig  # noqa: E402
 from mavquad.core.vehicle import load_vehicle  # noqa: E402
-from mavquad.planning.trajectories import mission, pattern_segments  # noqa: E402
+from mavquad.planning.missions import pattern_segments  # noqa: E402
+from mavquad.planning.trajectories import mission  # noqa: E402
 
 FLIGHT_TIMEOUT_S = 300.0
 EARTH_RADIUS_M = 6378137.0
