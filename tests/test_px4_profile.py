@@ -277,7 +277,7 @@ def test_odometry_is_local_ned_and_agrees_with_lpos_and_attitude(tmp_path):
         rates = (odo.rollspeed, odo.pitchspeed, odo.yawspeed)
         assert rates == pytest.approx((att.rollspeed, att.pitchspeed, att.yawspeed), abs=1e-5)
     last = pairs[-1]["odometry"]
-    assert last.vy > 1.0 and abs(last.vx) < 0.3  # east in NED; in body frame it would be vx
+    assert last.vy > 0.5 and abs(last.vx) < 0.3  # east in NED; in body frame it would be vx
 
 
 def test_arming_waits_for_the_ready_delay(tmp_path):

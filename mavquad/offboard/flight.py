@@ -288,7 +288,11 @@ class Flight:
         if self.output_name == "auto":
             self.output_name = ap.output
         self._check_output(ap)
-        self.telemetry.odometry, self.telemetry.params_bytewise = ap.odometry, ap.params_bytewise
+        # in lockstep the vehicle sends ATTITUDE and LOCAL_POSITION_NED every tick (our loop runs
+        # one tick per sample), whatever else it streams: mavquad-sitl's px4 profile sends
+        # ODOMETRY at PX4's 30 Hz beside them
+        self.telemetry.odometry = ap.odometry and not args.lockstep
+        self.telemetry.params_bytewise = ap.params_bytewise
         status_us = 1e6 / EXTENDED_SYS_STATE_HZ
         streams = [(mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, status_us)]
         if ap.prearm_check:
