@@ -26,13 +26,20 @@ demo: $(BIN)/.installed-run
 experiments: $(BIN)/.installed-run
 	$(BIN)/mavquad experiment all --out $(OUT)
 
+# The autopilot SITL flights (pytest -m autopilot: mostly waiting on the SITLs' 30-45 s boots)
+# run beside the rest, niced so that the real-time flights of the rest keep their CPU.
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest -q
+	nice -n 10 $(BIN)/python -m pytest -q -m autopilot > .pytest-autopilot.log 2>&1 & flights=$$!; \
+	$(BIN)/python -m pytest -q -m "not autopilot"; rest=$$?; \
+	wait $$flights; autopilot=$$?; \
+	echo "--- the autopilot flights (pytest -m autopilot), run beside the rest:"; \
+	cat .pytest-autopilot.log; \
+	[ $$rest -eq 0 ] && [ $$autopilot -eq 0 ]
 
 bench: $(BIN)/.installed
 	$(BIN)/python tools/bench_mpc.py --json
 
 clean:
-	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache .hypothesis
+	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache .hypothesis .pytest-autopilot.log

@@ -1,4 +1,5 @@
-"""Markers, and the autopilot SITLs booted as soon as the tests that fly them are collected."""
+"""The autopilot SITLs, booted as soon as the tests that fly them are collected (the markers
+are registered in pyproject.toml)."""
 
 from __future__ import annotations
 
@@ -6,13 +7,6 @@ import autopilots
 
 # the test modules that fly each autopilot SITL (tests/autopilots.py)
 _MODULES = {"test_ardupilot.py": "ardupilot", "test_px4.py": "px4"}
-
-
-def pytest_configure(config):
-    config.addinivalue_line(
-        "markers", "autopilot: flies a real autopilot SITL from ../shared (skipped without it)"
-    )
-    config.addinivalue_line("markers", "slow: takes more than ~20 s")
 
 
 def pytest_collection_finish(session):
