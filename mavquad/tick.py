@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import pairwise
 
 import numpy as np
@@ -37,10 +37,27 @@ class Plan:
     trajectory: object
     reference: Reference
     start_tick: int | None = None  # None: not started, hold the first sample
+    # where the vehicle's estimator has moved the world since the plan was made (its resets
+    # and jumps): the plan moves with it, so that the vehicle itself does not
+    offset_ned: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def index(self, k: int) -> int:
         """The reference sample of tick k."""
         return 0 if self.start_tick is None else max(0, k - self.start_tick)
+
+    def state_at(self, k: int) -> np.ndarray:
+        """The reference state (12,) of tick k."""
+        state = self.reference.state_at(self.index(k)).copy()
+        state[:3] += self.offset_ned
+        return state
+
+    def window(self, k: int, length: int, force_ned):
+        """The reference window (state, wrench, wrench rate) of length ticks from tick k."""
+        state, wrench, rate = self.reference.window(self.index(k), length, force_ned)
+        if np.any(self.offset_ned):
+            state = state.copy()
+            state[:, :3] += self.offset_ned
+        return state, wrench, rate
 
 
 @dataclass
@@ -83,15 +100,15 @@ class ControlTick:
         """The command for now_tick, after a measurement of measured_tick (None: none new)."""
         started = time.perf_counter()
         state, force = self.estimator.update(measurement, measured_tick, now_tick, uplink_ticks)
-        acting = self.plan.index(now_tick + uplink_ticks)
+        acting = now_tick + uplink_ticks
         guard = self.guard
         if guard is not None:
             filtered = self.estimator.estimator
             jump_m = filtered.position_innovation_m if measurement is not None else 0.0
             if trip := guard.check_estimate(state, force, jump_m):
-                return TickResult(None, state, force, self.plan.reference.state_at(acting), trip)
+                return TickResult(None, state, force, self.plan.state_at(acting), trip)
         estimated = time.perf_counter()
-        ref_state, ref_wrench, ref_rate = self.plan.reference.window(acting, self.window, force)
+        ref_state, ref_wrench, ref_rate = self.plan.window(acting, self.window, force)
         looked_up = time.perf_counter()
         out = command_in_heading_frame(self.controller, state, ref_state, ref_wrench, ref_rate)
         self.estimator.sent(now_tick, out.wrench)

@@ -42,7 +42,14 @@ LOCKSTEP_TIMEOUT_S = 1.0  # PROTOCOL.md: the vehicle advances anyway after this
 class FakeAutopilot(threading.Thread):
     """A generic-profile autopilot on an ephemeral UDP port; it answers whoever sends to it."""
 
-    def __init__(self, arm_result=ACCEPTED, lockstep=False, pause_after_arm=None, nan_after_s=None):
+    def __init__(
+        self,
+        arm_result=ACCEPTED,
+        lockstep=False,
+        pause_after_arm=None,
+        nan_after_s=None,
+        jump_after_s=None,
+    ):
         super().__init__(daemon=True)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
@@ -55,6 +62,7 @@ class FakeAutopilot(threading.Thread):
         self.arm_result, self.lockstep = arm_result, lockstep
         self.pause_after_arm = pause_after_arm  # (after s, for s): telemetry stops meanwhile
         self.nan_after_s = nan_after_s  # s after arming: the position it reports turns NaN
+        self.jump_after_s = jump_after_s  # (s after arming, m): its reported x jumps by m
         self.armed = False
         self.armed_at: float | None = None
         self.mode = 0
@@ -131,6 +139,9 @@ class FakeAutopilot(threading.Thread):
         since_arming = None if self.armed_at is None else time.monotonic() - self.armed_at
         if self.nan_after_s is not None and since_arming is not None:
             x[0] = math.nan if since_arming > self.nan_after_s else x[0]
+        if self.jump_after_s is not None and since_arming is not None:
+            after_s, jump_m = self.jump_after_s
+            x[0] += jump_m if since_arming > after_s else 0.0
         self.send(self.mav.attitude_encode(ms, *x[3:6], *x[9:12]))
         self.send(self.mav.local_position_ned_encode(ms, *x[0:3], *x[6:9]))
         if self.tick % 20 == 0:
@@ -344,6 +355,24 @@ def test_telemetry_that_turns_nan_trips_the_guard_and_lands(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["outcome"] == "guard"
     assert 2.5 < summary["ended_at_s"] < 3.5
+
+
+def test_an_estimate_that_jumps_moves_the_plan_not_the_vehicle(tmp_path):
+    """The reported position jumps 1.5 m north in flight (an estimator correction): the plan
+    follows it, so the vehicle itself stays over the spot it hovered above."""
+    with FakeAutopilot(jump_after_s=(3.0, 1.5)) as fake:
+        proc = fly(fake.port, "--duration", "6", log_dir=tmp_path)
+        wait_for(lambda: fake.armed_at is not None, 20, "arming")
+        wait_for(lambda: time.monotonic() - fake.armed_at > 2.9, 10, "the hover before the jump")
+        x_before = fake.plant.x[0]
+        drift = []
+        while proc.poll() is None:
+            drift.append(abs(fake.plant.x[0] - x_before))
+            time.sleep(0.05)
+        code, _, err = finish(proc)
+    assert code == 0, err
+    assert "estimate jumped by 1.50 m: the plan moves with it" in err
+    assert max(drift) < 0.3  # without the plan moving it flies 1.5 m south
 
 
 def test_sigquit_is_the_emergency_stop(tmp_path):

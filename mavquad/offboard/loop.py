@@ -11,7 +11,9 @@ none came.  A tick that runs a period past its window's end skips the ticks it m
 estimator predicts through them) and counts them as missed deadlines; so does a tick whose setpoint
 leaves after the next tick was due.  Lockstep (PROTOCOL.md): one tick per telemetry sample, at
 the vehicle's time, which the setpoint echoes.  A sample right after the vehicle's estimator
-reset (`Sample.reset`) restarts the estimator there: its step is no motion to fuse.
+reset (`Sample.reset`), or one that jumped farther than the guard's jump limit from our estimate,
+restarts the estimator there (its step is no motion to fuse) and, in flight, moves the plan by
+the step, so that the vehicle itself stays where it is; too many such steps trip the guard.
 
 Until `start` the loop holds the plan's first sample (at rest where the vehicle is) and logs
 nothing; `start` re-initializes the estimator at the latest measurement and starts the plan's
@@ -74,6 +76,7 @@ LOG_EXTRA = (
 FLIGHT_COLUMNS = LOG_COLUMNS + LOG_EXTRA
 OPEN_EARLY = 0.5  # real time: a tick takes samples from this share of a period before it is due
 WAIT_LATE = 0.3  # and waits for one until this share after; then it runs on the last
+MAX_JUMPS, JUMP_WINDOW_S = 5, 10.0  # estimator steps followed before the guard trips
 PHASE_GAIN = 0.05  # share of the phase error corrected per tick (a ~20-tick time constant)
 
 
@@ -135,6 +138,8 @@ class ControlLoop:
         self.tick = ControlTick(controller, self.estimator, plan, None)  # guarded from `start`
         self.trip: str | None = None  # the guard's reason, once it tripped
         self.vehicle_skipped_ticks = 0  # lockstep: ticks the vehicle ran without our setpoint
+        self._estimate_ned = telemetry.sample.state[:3].copy()  # the latest tick's, NED
+        self._jumps_s: list[float] = []  # flight times of the estimator's recent steps
         self._force = np.zeros(3)
         self._k = -1
         self._first_tick = 0  # of the flight, set by `start`
@@ -303,8 +308,8 @@ class ControlLoop:
             warn(f"telemetry back after a {gap_s:.2f} s gap: estimator re-initialized")
             self._restart_estimator(sample)
             self._stale_since, self.recovered_s = None, sample.arrival_s
-        if sample.reset and sample.seq != self._seq:  # the vehicle's estimator reset: its
-            self._restart_estimator(sample)  # position stepped, the vehicle did not move
+        if sample.seq != self._seq:
+            self._follow_estimator_steps(sample)
         fresh = sample.seq != self._seq
         self._seq = sample.seq
         self._sample_k = min(self._taken_at(sample), self._k)  # not after now, whatever delay_s
@@ -312,6 +317,7 @@ class ControlLoop:
             sample.state if fresh else None, self._sample_k, self._k, self.uplink_ticks
         )
         self._force, self.ref_state, out = result.force_ned, result.ref_state, result.output
+        self._estimate_ned = result.state[:3]
         if out is not None:
             if out.info.get("status") == "interrupted":
                 # OSQP's Ctrl-C listener swallowed a SIGINT that arrived during the solve: pass it
@@ -325,13 +331,39 @@ class ControlLoop:
             warn(f"guard: {result.trip}: handing the vehicle to the autopilot")
             self.stop()
 
+    def _follow_estimator_steps(self, sample: Sample) -> None:
+        """The vehicle's estimator reset (its reset counter), or its position jumped farther
+        from ours than the guard's jump limit: the estimate stepped, the vehicle did not move.
+        Our estimator restarts at the sample and, in flight, the plan moves with the step; more
+        than MAX_JUMPS of them within JUMP_WINDOW_S is an estimator not to fly on: the guard
+        trips."""
+        step = sample.state[:3] - self._estimate_ned
+        jumped = self.guard is not None and np.linalg.norm(step) > self.guard.limits.jump_m
+        if not (sample.reset or (jumped and self.flying)):
+            return
+        self._restart_estimator(sample)
+        if not self.flying:
+            return  # on the ground: the plan's origin is taken at take-off
+        self.plan.offset_ned = self.plan.offset_ned + step
+        kind = "reset" if sample.reset else "jumped"
+        size_m = float(np.linalg.norm(step))
+        warn(f"the vehicle's estimate {kind} by {size_m:.2f} m: the plan moves with it")
+        now_s = self.flight_time_s
+        self._jumps_s = [t for t in self._jumps_s if now_s - t < JUMP_WINDOW_S] + [now_s]
+        if self.guard is not None and len(self._jumps_s) > MAX_JUMPS:
+            self.trip = (
+                f"the vehicle's estimate stepped {len(self._jumps_s)} times in {JUMP_WINDOW_S:g} s"
+            )
+            warn(f"guard: {self.trip}: handing the vehicle to the autopilot")
+            self.stop()
+
     def _blind(self, time_us: int) -> None:
         """Stale telemetry: send the safe command; warn once per episode."""
         if self._stale_since is None:
             self._stale_since = self.telemetry.sample.arrival_s  # the last sample seen
             self.stats.stale_episodes += self.flying
             warn(f"telemetry stale (> {STALE_S:g} s): sending hover thrust, level")
-        self.ref_state = self.plan.reference.state_at(self.plan.index(self._k + self.uplink_ticks))
+        self.ref_state = self.plan.state_at(self._k + self.uplink_ticks)
         self.output.send_safe(float(self.telemetry.sample.state[5]), time_us)
         self.sent += 1
         self.estimator.sent(self._k, self.hover)
@@ -352,7 +384,7 @@ class ControlLoop:
         else:
             shares = out.rotor_thrusts_n / self.vehicle.motor_thrust_max_n
             wrench, solve = out.wrench, (out.solve_ms, out.fallback, out.saturated)
-        ref = self.plan.reference.state_at(self.plan.index(self._sample_k))
+        ref = self.plan.state_at(self._sample_k)
         self.recorder.append(
             (
                 self.flight_time_s,
