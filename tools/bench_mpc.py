@@ -61,7 +61,7 @@ class Recorder:
 # (set name, experiment, run label): the flights whose ticks are replayed, set by set
 TICK_SETS = (
     ("step", "step", "mpc"),  # shaped: no constraint binds
-    ("helix", "spiral", "mpc"),
+    ("helix", "helix", "mpc"),
     ("raw_step", "step", "mpc_raw"),  # the setpoint jumps: rotors and tilt bind
     ("wind", "wind", "mpc_dryden"),  # 50 km/h takes 41.5° of 45°: gusts push it to the limit
     ("large_offset", None, None),  # hover, released 3 m off to the side
