@@ -1,4 +1,5 @@
-"""The paper's experiments, in process: open loop, step, line, helix, noise, wind, mismatch, heading.
+"""The paper's experiments, in process (open loop, step, line, helix, noise, wind, mismatch),
+and the start headings.
 
 Each experiment is a list of runs (a label, a controller configuration and a plant set-up);
 `run_experiment` flies them, writes metrics.json, one CSV per run and paper-style plots into
