@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mavquad.control.mpc import TIMED_OUT
 from mavquad.core.frames import tilt_rad
 
 
@@ -24,7 +25,7 @@ class GuardLimits:
     position_error_m: float = 1.0  # |estimate - reference| beyond this ...
     position_error_s: float = 0.5  # ... for longer than this trips
     tilt_margin_deg: float = 20.0  # beyond the controller's tilt limit (its soft constraint)
-    solver_failures_s: float = 0.25  # MPC falling back this long in a row
+    solver_failures_s: float = 0.25  # MPC failing (not timing out) this long in a row
     jump_m: float = 1.0  # a measurement this far from the estimator's prediction
 
     def __post_init__(self):
@@ -74,7 +75,9 @@ class Guard:
                 f"position error {error_m:.2f} m beyond {limits.position_error_m:g} m for more "
                 f"than {limits.position_error_s:g} s"
             )
-        self._failure_ticks = self._failure_ticks + 1 if output.fallback else 0
+        # a solve cut at its time limit is no failure: the LQR flies that tick by design
+        failed = output.fallback and output.info.get("status") != TIMED_OUT
+        self._failure_ticks = self._failure_ticks + 1 if failed else 0
         if self._failure_ticks > self._failure_ticks_max:
             return self._tripped(
                 f"the MPC solve failed for more than {limits.solver_failures_s:g} s in a row"
