@@ -87,23 +87,37 @@ def check_unasked_streams(rates: dict[str, float], ready: bool, duration_s: floa
 
 def check_odometry_frames(client: Client, system: int) -> None:
     """ODOMETRY as PX4 sends it: LOCAL_NED frame and child frame, its estimate, LPOS's position."""
-    since = client.mark()
     odometry = client.wait("ODOMETRY", lambda m: m.get_srcSystem() == system, timeout=3)
     assert odometry.frame_id == mavlink2.MAV_FRAME_LOCAL_NED
     assert odometry.child_frame_id == mavlink2.MAV_FRAME_LOCAL_NED
     assert odometry.estimator_type == mavlink2.MAV_ESTIMATOR_TYPE_AUTOPILOT
     assert math.isclose(sum(c * c for c in odometry.q), 1.0, abs_tol=1e-4)
-    # both are the one estimate: the LOCAL_POSITION_NED stamped as this ODOMETRY (PX4's drifts
-    # before it uses GPS, so messages of other times differ by centimetres a tenth of a second)
-    stamp_ms = odometry.time_usec // 1000
-    position = client.wait(
-        "LOCAL_POSITION_NED",
-        lambda m: m.get_srcSystem() == system and abs(m.time_boot_ms - stamp_ms) <= 1,
-        timeout=3,
-        since=since,
-    )
+    # both are the one estimate: an ODOMETRY and a LOCAL_POSITION_NED of the same stamp agree
+    # (PX4's drifts before it uses GPS, so messages of other times differ by centimetres a tenth
+    # of a second). The two streams are sent at their own moments, so under load a pair of one
+    # stamp can take a few seconds to come: the first such pair within 15 s.
+    since, deadline = client.mark(), time.monotonic() + 15.0
+    while (pair := same_stamp_pair(client.history[since:], system)) is None:
+        assert time.monotonic() < deadline, "no ODOMETRY and LOCAL_POSITION_NED of one stamp"
+        client.pump(0.1)
+    odometry, position = pair
     for axis in "xyz":
         assert abs(getattr(odometry, axis) - getattr(position, axis)) < 0.01, axis
+
+
+def same_stamp_pair(messages: list, system: int):
+    """An (ODOMETRY, LOCAL_POSITION_NED) of system stamped within 1 ms of each other, or None."""
+    odometry_ms = {
+        m.time_usec // 1000: m
+        for m in messages
+        if m.get_type() == "ODOMETRY" and m.get_srcSystem() == system
+    }
+    for m in messages:
+        if m.get_type() == "LOCAL_POSITION_NED" and m.get_srcSystem() == system:
+            for ms in (m.time_boot_ms - 1, m.time_boot_ms, m.time_boot_ms + 1):
+                if ms in odometry_ms:
+                    return odometry_ms[ms], m
+    return None
 
 
 def check_arming_refused_before_ready(client: Client, system: int) -> None:
