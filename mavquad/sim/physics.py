@@ -104,14 +104,16 @@ class Plant:
         self._ground_contact()
 
     def _ground_contact(self) -> None:
-        """The ground carries the vehicle: it rests level on it and cannot sink below it."""
-        x, ground = self.x, self.ground_z_ned_m
-        if x[2] < ground or (x[2] == ground and x[8] < 0.0):
-            self.on_ground = False
-            return
-        self.on_ground = True
-        x[2] = ground
-        x[3] = x[4] = 0.0
-        x[6] = x[7] = 0.0
-        x[8] = min(0.0, x[8])
-        x[9] = x[10] = x[11] = 0.0
+        rested = resting_on_ground(self.x, self.ground_z_ned_m)
+        self.on_ground = rested is not None
+        if rested is not None:
+            self.x = rested
+
+
+def resting_on_ground(x, ground_z_ned_m: float) -> list | None:
+    """The 12-state x as the ground leaves it: level at ground height, not sinking, with no
+    horizontal motion or rotation (only yaw and a climb are kept); None when x is in the air
+    (above the ground, or on it and climbing). Every plant of the SITL uses this one rule."""
+    if x[2] < ground_z_ned_m or (x[2] == ground_z_ned_m and x[8] < 0.0):
+        return None
+    return [x[0], x[1], ground_z_ned_m, 0.0, 0.0, x[5], 0.0, 0.0, min(0.0, x[8]), 0.0, 0.0, 0.0]

@@ -23,6 +23,7 @@ from scipy.spatial.transform import Rotation
 from mavquad.core.frames import euler_from_rotation, rotation_body_to_ned, wrap_angle
 from mavquad.core.mixer import mixer_matrix
 from mavquad.core.vehicle import Vehicle
+from mavquad.sim.physics import resting_on_ground
 
 # NWU -> NED and FLU -> FRD: a half turn about x, i.e. diag(1, -1, -1); its own inverse
 FLIP = np.round(rotation_body_to_ned(math.pi, 0.0, 0.0))
@@ -229,15 +230,10 @@ class RotorPyPlant:
         }
 
     def _ground_contact(self) -> None:
-        """The ground carries the vehicle: it rests level on it and cannot sink below it."""
-        x, ground = self.x, self.ground_z_ned_m
-        if x[2] < ground or (x[2] == ground and x[8] < 0.0):
-            self.on_ground = False
-            return
-        self.on_ground = True
-        self._set_state(
-            [x[0], x[1], ground, 0.0, 0.0, x[5], 0.0, 0.0, min(0.0, x[8]), 0.0, 0.0, 0.0]
-        )
+        rested = resting_on_ground(self.x, self.ground_z_ned_m)
+        self.on_ground = rested is not None
+        if rested is not None:
+            self._set_state(rested)
 
 
 def _fmt(value) -> str:
