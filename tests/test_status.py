@@ -2,6 +2,10 @@
 
 import io
 
+from pymavlink.dialects.v20 import common as mavlink2
+
+from mavquad.offboard.loop import LoopStats
+from mavquad.offboard.outputs import AUTOPILOTS
 from mavquad.offboard.status import (
     PLAIN_PERIOD_S,
     PROGRESS_PERIOD_S,
@@ -109,3 +113,30 @@ def test_progress_at_most_once_a_period_and_not_for_short_waits():
         f"mavquad: waiting for a heartbeat on udpin:0.0.0.0:14540: {PROGRESS_PERIOD_S:.0f} s of "
         "60 s"
     ]
+
+
+def test_modes_are_named_for_every_autopilot():
+    """Ours for the offboard and landing modes, pymavlink's for PX4's and ArduPilot's others
+    (not a raw custom_mode such as 50593792), the number for the generic SITL's."""
+    px4 = AUTOPILOTS[mavlink2.MAV_AUTOPILOT_PX4]
+    ardupilot = AUTOPILOTS[mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA]
+    generic = AUTOPILOTS[mavlink2.MAV_AUTOPILOT_GENERIC]
+
+    def heartbeat(autopilot: int, custom_mode: int):
+        flags = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        quadrotor = mavlink2.MAV_TYPE_QUADROTOR
+        return mavlink2.MAVLink_heartbeat_message(quadrotor, autopilot, flags, custom_mode, 4, 3)
+
+    assert px4.name_mode(heartbeat(mavlink2.MAV_AUTOPILOT_PX4, px4.custom_mode)) == "OFFBOARD"
+    assert px4.name_mode(heartbeat(mavlink2.MAV_AUTOPILOT_PX4, 50593792)) == "LOITER"
+    named = ardupilot.name_mode(heartbeat(mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 5))
+    assert named == "LOITER"
+    assert generic.name_mode(heartbeat(mavlink2.MAV_AUTOPILOT_GENERIC, 77)) == "mode 77"
+    assert generic.name_mode(None) == "mode unknown"
+
+
+def test_on_time_share_counts_skipped_ticks_as_due():
+    """3 ticks run after 5 skipped: 5 of 8 due missed, never a share below 0."""
+    stats = LoopStats(ticks=3, skipped_ticks=5, missed_deadlines=5)
+    assert stats.on_time_share == 3 / 8
+    assert LoopStats().on_time_share is None

@@ -783,18 +783,16 @@ class Flight:
 
     def _snapshot(self) -> StatusSnapshot:
         """What the status line shows of the flight now."""
-        loop, telemetry, ap = self.loop, self.telemetry, self.autopilot
+        loop, telemetry = self.loop, self.telemetry
         state = telemetry.sample.state
-        names = {ap.custom_mode: ap.mode_name, ap.land_custom_mode: ap.land_name}
-        custom_mode = telemetry.heartbeat.custom_mode if telemetry.heartbeat else None
         stats = loop.stats
         return StatusSnapshot(
             phase=self._phase(),
-            mode=names.get(custom_mode, f"mode {custom_mode}"),
+            mode=self.autopilot.name_mode(telemetry.heartbeat),
             armed=telemetry.armed,
             position_error_m=float(np.linalg.norm(state[:3] - loop.ref_state[:3])),
             tilt_deg=math.degrees(tilt_rad(state[3], state[4])),
-            on_time_share=1.0 - stats.missed_deadlines / stats.ticks if stats.ticks else None,
+            on_time_share=stats.on_time_share,
             link_share=1.0 - stats.safe_ticks / stats.ticks if stats.ticks else None,
         )
 

@@ -89,12 +89,19 @@ def warn(text: str) -> None:
 class LoopStats:
     """Counters over the ticks since `start` (the flight's ticks)."""
 
-    ticks: int = 0
+    ticks: int = 0  # run
+    skipped_ticks: int = 0  # due but never run (the vehicle held the last setpoint)
     missed_deadlines: int = 0  # skipped ticks and setpoints sent after the next tick was due
     safe_ticks: int = 0
     stale_episodes: int = 0
     started_s: float | None = None  # time.monotonic() of `start`
     ended_s: float | None = None
+
+    @property
+    def on_time_share(self) -> float | None:
+        """Of the ticks due so far (run or skipped), the share that met its deadline."""
+        due = self.ticks + self.skipped_ticks
+        return 1.0 - self.missed_deadlines / due if due else None
 
 
 class ControlLoop:
@@ -261,6 +268,7 @@ class ControlLoop:
             behind = int((now - self._t0) / period - WAIT_LATE) - k
             if behind > 0:  # ticks never run (the vehicle held the last setpoint)
                 if self.flying:
+                    self.stats.skipped_ticks += behind
                     self.stats.missed_deadlines += behind
                 k += behind
                 due = self._t0 + k * period

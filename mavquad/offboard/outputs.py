@@ -52,6 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
+from pymavlink.mavutil import mode_string_v10
 
 from mavquad.control.common import ControlOutput
 from mavquad.core.dynamics import hover_wrench
@@ -112,6 +113,22 @@ class Autopilot:
     params_bytewise: bool = False  # integer parameters come bit-cast in PARAM_VALUE
     noise: NoiseLevels | None = None  # of its estimates, for our estimator (None: the default)
     measured: tuple[int, ...] | None = None  # states our estimator fuses (None: all)
+
+    def name_mode(self, heartbeat) -> str:
+        """The mode a HEARTBEAT (or None) shows, named: ours for the offboard and landing
+        modes, pymavlink's for the rest of PX4's and ArduPilot's, its number otherwise."""
+        if heartbeat is None:
+            return "mode unknown"
+        names = {self.custom_mode: self.mode_name, self.land_custom_mode: self.land_name}
+        if heartbeat.custom_mode in names:
+            return names[heartbeat.custom_mode]
+        if heartbeat.autopilot in NAMED_BY_PYMAVLINK:
+            return mode_string_v10(heartbeat)
+        return f"mode {heartbeat.custom_mode}"
+
+
+# the autopilots whose HEARTBEAT custom modes pymavlink names
+NAMED_BY_PYMAVLINK = (mavlink2.MAV_AUTOPILOT_PX4, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
 
 
 _GENERIC, _ARDUCOPTER = GENERIC_MODES, ARDUCOPTER_MODES

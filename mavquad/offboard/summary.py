@@ -22,7 +22,6 @@ def summarize(flight, log_dir: Path) -> str:
     stats = loop.stats
     wall_s = (stats.ended_s or time.monotonic()) - stats.started_s
     flown_s = float(log["t"][-1]) + loop.period_s
-    scheduled = round(flown_s / loop.period_s)  # ticks due, run or skipped
     summary = {
         "trajectory": args.trajectory,
         "controller": args.controller,
@@ -31,7 +30,7 @@ def summarize(flight, log_dir: Path) -> str:
         "lockstep": args.lockstep,
         "rate_hz": loop.config.rate_hz,
         **asdict(stats),
-        "deadline_share": 1.0 - stats.missed_deadlines / scheduled,
+        "deadline_share": stats.on_time_share,
         "flown_s": flown_s,
         "wall_s": wall_s,
         "real_time_factor": flown_s / wall_s if wall_s > 0 else None,
