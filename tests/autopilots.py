@@ -18,6 +18,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -143,6 +144,26 @@ def stop_all() -> None:
         _started.popitem()[1].stop()
 
 
+# `make test` names a file here that exists while the other tests run: the flights, real time
+# against SITLs that run in real time, wait until it is gone, so that they fly on a machine
+# those tests do not load (flown beside them, two cores starved the niced flights until the
+# guard tripped on tilts of 67 deg); the SITLs boot meanwhile
+FLY_AFTER_ENV = "MAVQUAD_AUTOPILOT_FLIGHTS_AFTER"
+FLY_AFTER_TIMEOUT_S = 3600.0
+
+
+def wait_for_a_quiet_machine() -> None:
+    """Return once the file $MAVQUAD_AUTOPILOT_FLIGHTS_AFTER names is gone (at once if unset)."""
+    marker = os.environ.get(FLY_AFTER_ENV)
+    if not marker:
+        return
+    deadline = time.monotonic() + FLY_AFTER_TIMEOUT_S
+    while Path(marker).exists():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{marker} still there after {FLY_AFTER_TIMEOUT_S:g} s")
+        time.sleep(0.5)
+
+
 def fly(sitl: AutopilotSitl, log_dir: Path, *args: str) -> subprocess.Popen:
     """`mavquad fly` against sitl with its vehicle file, logging in log_dir."""
     kind = sitl.kind
@@ -183,3 +204,18 @@ def hovering(csv_path: Path) -> bool:
     except (FileNotFoundError, ValueError):
         return False
     return log.size > 1 and log["t"][-1] > 3.0 and -log["z"][-1] > 0.8
+
+
+def kill_once_hovering(sitl: AutopilotSitl, log_dir: Path, timeout_s: float) -> float:
+    """Fly a long hover against sitl and SIGKILL `mavquad fly` once it hovers (a controller
+    lost in the air); the time.monotonic() of the kill."""
+    proc = fly(sitl, log_dir, "--trajectory", "hover", "--duration", "60")
+    deadline = time.monotonic() + timeout_s
+    while not hovering(log_dir / "flight.csv"):
+        assert proc.poll() is None, proc.communicate()[1]
+        assert time.monotonic() < deadline, "never hovered"
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    killed_s = time.monotonic()
+    proc.communicate()
+    return killed_s

@@ -8,8 +8,6 @@ LAND) that sets the bit with consent, and a flight whose controller is killed in
 from __future__ import annotations
 
 import math
-import signal
-import time
 
 import autopilots
 import numpy as np
@@ -87,14 +85,7 @@ def test_demo_flight_at_heading_90_lands_itself(sitl, tmp_path):
 def test_killed_controller_leaves_it_level_holding_altitude(sitl, tmp_path):
     """GUID_TIMEOUT (3 s): ArduPilot levels and holds altitude in GUIDED_NOGPS, armed, until
     someone lands it; it is not lost."""
-    proc = autopilots.fly(sitl, tmp_path, "--trajectory", "hover", "--duration", "60")
-    deadline = time.monotonic() + FLIGHT_TIMEOUT_S
-    while not autopilots.hovering(tmp_path / "flight.csv"):
-        assert proc.poll() is None, proc.communicate()[1]
-        assert time.monotonic() < deadline, "never hovered"
-        time.sleep(0.2)
-    proc.send_signal(signal.SIGKILL)
-    proc.communicate()
+    autopilots.kill_once_hovering(sitl, tmp_path, FLIGHT_TIMEOUT_S)
     client = autopilots.observe(sitl)
     try:
         client.wait("HEARTBEAT", timeout=5.0)

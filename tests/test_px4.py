@@ -10,7 +10,6 @@ messages PX4 sends (ODOMETRY, its reset counter, bit-cast integer parameters, pr
 from __future__ import annotations
 
 import math
-import signal
 import struct
 import time
 
@@ -201,15 +200,7 @@ def test_demo_flight_lands_itself(sitl, tmp_path):
 @flies_px4
 def test_killed_controller_fails_safe_and_lands(sitl, tmp_path):
     """No setpoint for COM_OF_LOSS_T (1 s): PX4 leaves OFFBOARD, descends, lands and disarms."""
-    proc = autopilots.fly(sitl, tmp_path, "--trajectory", "hover", "--duration", "60")
-    deadline = time.monotonic() + FLIGHT_TIMEOUT_S
-    while not autopilots.hovering(tmp_path / "flight.csv"):
-        assert proc.poll() is None, proc.communicate()[1]
-        assert time.monotonic() < deadline, "never hovered"
-        time.sleep(0.2)
-    proc.send_signal(signal.SIGKILL)
-    killed = time.monotonic()
-    proc.communicate()
+    killed = autopilots.kill_once_hovering(sitl, tmp_path, FLIGHT_TIMEOUT_S)
     client = autopilots.observe(sitl)
     try:
         # measured: out of OFFBOARD (POSCTL, CRITICAL) 1.5 s after the last setpoint
