@@ -26,15 +26,18 @@ demo: $(BIN)/.installed-run
 experiments: $(BIN)/.installed-run
 	$(BIN)/mavquad experiment all --out $(OUT)
 
-# The autopilot SITL flights (pytest -m autopilot: mostly waiting on the SITLs' 30-45 s boots)
-# run beside the rest, niced so that the real-time flights of the rest keep their CPU.
+# The autopilot SITL tests (pytest -m autopilot) boot their SITLs beside the rest (30-45 s of
+# waiting), niced, then wait until the rest is done and .tests-running gone: they fly in real
+# time against SITLs that run in real time, and starved by the rest they tripped the guard.
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	nice -n 10 $(BIN)/python -m pytest -q -m autopilot > .pytest-autopilot.log 2>&1 & flights=$$!; \
-	$(BIN)/python -m pytest -q -m "not autopilot"; rest=$$?; \
+	touch $(CURDIR)/.tests-running
+	MAVQUAD_AUTOPILOT_FLIGHTS_AFTER=$(CURDIR)/.tests-running nice -n 10 \
+	  $(BIN)/python -m pytest -q -m autopilot > .pytest-autopilot.log 2>&1 & flights=$$!; \
+	$(BIN)/python -m pytest -q -m "not autopilot"; rest=$$?; rm -f $(CURDIR)/.tests-running; \
 	wait $$flights; autopilot=$$?; \
-	echo "--- the autopilot flights (pytest -m autopilot), run beside the rest:"; \
+	echo "--- the autopilot tests (pytest -m autopilot), flown after the rest:"; \
 	cat .pytest-autopilot.log; \
 	[ $$rest -eq 0 ] && [ $$autopilot -eq 0 ]
 
@@ -42,4 +45,4 @@ bench: $(BIN)/.installed
 	$(BIN)/python tools/bench_mpc.py --json
 
 clean:
-	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache .hypothesis .pytest-autopilot.log
+	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache .hypothesis .pytest-autopilot.log .tests-running

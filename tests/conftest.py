@@ -1,5 +1,5 @@
-"""The autopilot SITLs, booted as soon as the tests that fly them are collected (the markers
-are registered in pyproject.toml)."""
+"""The autopilot SITLs, booted as soon as the tests that fly them are collected, and their tests
+held until the machine is quiet (the markers are registered in pyproject.toml)."""
 
 from __future__ import annotations
 
@@ -21,6 +21,12 @@ def pytest_collection_finish(session):
     }
     for name in sorted(wanted - {None}):
         autopilots.start_early(name)
+
+
+def pytest_runtest_setup(item):
+    """An autopilot test runs once the machine is quiet (`autopilots.wait_for_a_quiet_machine`)."""
+    if item.get_closest_marker("autopilot") is not None:
+        autopilots.wait_for_a_quiet_machine()
 
 
 def pytest_sessionfinish(session):
