@@ -49,6 +49,7 @@ class FakeAutopilot(threading.Thread):
         pause_after_arm=None,
         nan_after_s=None,
         jump_after_s=None,
+        drift_until_s=None,
     ):
         super().__init__(daemon=True)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -63,6 +64,9 @@ class FakeAutopilot(threading.Thread):
         self.pause_after_arm = pause_after_arm  # (after s, for s): telemetry stops meanwhile
         self.nan_after_s = nan_after_s  # s after arming: the position it reports turns NaN
         self.jump_after_s = jump_after_s  # (s after arming, m): its reported x jumps by m
+        # (s after the first contact, m/s): until then, disarmed, its estimate moves north
+        self.drift_until_s = drift_until_s
+        self.contact_s: float | None = None
         self.armed = False
         self.armed_at: float | None = None
         self.mode = 0
@@ -94,7 +98,7 @@ class FakeAutopilot(threading.Thread):
             if ready:
                 data, peer = self.sock.recvfrom(4096)
                 if self.peer is None:
-                    due = beat_due = now  # say hello at once
+                    due = beat_due = self.contact_s = now  # say hello at once
                 self.peer = peer
                 for msg in self.mav.parse_buffer(data) or []:
                     if self.handle(msg, now):
@@ -142,6 +146,9 @@ class FakeAutopilot(threading.Thread):
         if self.jump_after_s is not None and since_arming is not None:
             after_s, jump_m = self.jump_after_s
             x[0] += jump_m if since_arming > after_s else 0.0
+        if self.drift_until_s is not None and self.contact_s is not None and not self.armed:
+            until_s, speed_mps = self.drift_until_s
+            x[6] += speed_mps if time.monotonic() - self.contact_s < until_s else 0.0
         self.send(self.mav.attitude_encode(ms, *x[3:6], *x[9:12]))
         self.send(self.mav.local_position_ned_encode(ms, *x[0:3], *x[6:9]))
         if self.tick % 20 == 0:
@@ -373,6 +380,19 @@ def test_an_estimate_that_jumps_moves_the_plan_not_the_vehicle(tmp_path):
     assert code == 0, err
     assert "estimate jumped by 1.50 m: the plan moves with it" in err
     assert max(drift) < 0.3  # without the plan moving it flies 1.5 m south
+
+
+def test_no_take_off_while_the_estimate_moves_on_the_ground(tmp_path):
+    """The estimate says 0.6 m/s north while the vehicle stands (PX4 SIH's EKF2 did): mavquad
+    waits, saying so, and arms only once the estimate is at rest."""
+    with FakeAutopilot(drift_until_s=(6.0, 0.6)) as fake:
+        code, _, err = finish(fly(fake.port, "--duration", "2", log_dir=tmp_path))
+        assert fake.armed_at is not None and fake.armed_at - fake.contact_s > 6.0
+    assert code == 0, err
+    assert (
+        "mavquad: waiting for the vehicle's estimate to come to rest on the ground (it says "
+        "0.60 m/s; < 0.2 m/s to take off): 5 s of 120 s"
+    ) in err.splitlines()
 
 
 def test_sigquit_is_the_emergency_stop(tmp_path):

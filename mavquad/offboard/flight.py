@@ -87,6 +87,9 @@ ARM_TIMEOUT_S = 3.5  # 8 tries (0.25 s, then every 0.5 s): on a link losing 20 %
 # one try in three goes unanswered, and all eight about once in 3000
 STREAM_ACK_TIMEOUT_S = 1.0  # SET_MESSAGE_INTERVAL is only a request: no ACK is not an error
 PARAM_TIMEOUT_S = 1.0  # for the parameters asked for; those untold take their defaults
+# a take-off on an estimate that moves while the vehicle stands (PX4 SIH's EKF2 said 0.6 m/s
+# once) fights motion that is not there: it tipped a PX4 over to 70 deg
+AT_REST_SPEED_MPS = 0.2
 READY_TIMEOUT_S = 120.0  # for position and pre-arm readiness (ArduPilot SITL: ~42 s, PX4 ~35 s)
 RATE_SHARE_MIN = 0.8  # samples/s (counted while setpoints stream before arming) below this
 # share of the loop rate are warned about
@@ -396,8 +399,9 @@ class Flight:
             )
 
     async def _wait_ready(self, prearm: bool) -> None:
-        """Wait for a position estimate (fresh samples) and, with prearm, the autopilot's
-        pre-arm readiness if it reports one; say on stderr what is awaited now and then (Progress).
+        """Wait for a position estimate (fresh samples), with prearm the autopilot's pre-arm
+        readiness if it reports one, and, disarmed, an estimate at rest (AT_REST_SPEED_MPS); say
+        on stderr what is awaited now and then (Progress).
         PX4 judges readiness in its current mode: disarmed in AUTO.LAND or in OFFBOARD (where
         its last flight may have left it) it is never ready, or only while setpoints stream."""
         telemetry, ap = self.telemetry, self.autopilot
@@ -405,10 +409,16 @@ class Flight:
         samples = ("ODOMETRY or " if ap.odometry else "") + "ATTITUDE and LOCAL_POSITION_NED"
         while True:
             now = time.monotonic()
+            speed_mps = float(np.linalg.norm(telemetry.sample.state[6:9]))
             if telemetry.stale(now):
                 awaited = f"position estimate ({samples})"
             elif prearm and ap.prearm_check and not telemetry.ready_to_arm:
                 awaited = "pre-arm checks (SYS_STATUS)"
+            elif not telemetry.armed and not speed_mps < AT_REST_SPEED_MPS:
+                awaited = (
+                    f"estimate to come to rest on the ground (it says {speed_mps:.2f} m/s; "
+                    f"< {AT_REST_SPEED_MPS:g} m/s to take off)"
+                )
             else:
                 return
             waited_s = now - started
