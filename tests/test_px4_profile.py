@@ -11,6 +11,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 from sitl_harness import HOVER_THRUST, Client, start
@@ -92,32 +93,38 @@ def check_odometry_frames(client: Client, system: int) -> None:
     assert odometry.child_frame_id == mavlink2.MAV_FRAME_LOCAL_NED
     assert odometry.estimator_type == mavlink2.MAV_ESTIMATOR_TYPE_AUTOPILOT
     assert math.isclose(sum(c * c for c in odometry.q), 1.0, abs_tol=1e-4)
-    # both are the one estimate: an ODOMETRY and a LOCAL_POSITION_NED of the same stamp agree
-    # (PX4's drifts before it uses GPS, so messages of other times differ by centimetres a tenth
-    # of a second). The two streams are sent at their own moments, so under load a pair of one
-    # stamp can take a few seconds to come: the first such pair within 15 s.
-    since, deadline = client.mark(), time.monotonic() + 15.0
-    while (pair := same_stamp_pair(client.history[since:], system)) is None:
-        assert time.monotonic() < deadline, "no ODOMETRY and LOCAL_POSITION_NED of one stamp"
-        client.pump(0.1)
-    odometry, position = pair
-    for axis in "xyz":
-        assert abs(getattr(odometry, axis) - getattr(position, axis)) < 0.01, axis
+    # both are the one estimate: LOCAL_POSITION_NED, interpolated to each ODOMETRY's stamp,
+    # agrees with it (PX4's drifts before it uses GPS, centimetres a tenth of a second, and
+    # in some boots the two streams never carry the same stamp; here the median difference
+    # was 0.3 mm, a frame mixed up would be metres off)
+    messages = client.collect(3.0)
+    differences_m = lpos_minus_odometry_m(messages, system)
+    assert len(differences_m) >= 30, f"{len(differences_m)} ODOMETRY between two LPOS in 3 s"
+    assert float(np.median(differences_m)) < 0.01
 
 
-def same_stamp_pair(messages: list, system: int):
-    """An (ODOMETRY, LOCAL_POSITION_NED) of system stamped within 1 ms of each other, or None."""
-    odometry_ms = {
-        m.time_usec // 1000: m
+def lpos_minus_odometry_m(messages: list, system: int) -> list[float]:
+    """For each ODOMETRY of system between two LOCAL_POSITION_NED at most 0.1 s apart: how far
+    (the largest axis, m) the two LPOS interpolated to its stamp are from it."""
+    positions = [
+        (m.time_boot_ms, (m.x, m.y, m.z))
         for m in messages
-        if m.get_type() == "ODOMETRY" and m.get_srcSystem() == system
-    }
+        if m.get_type() == "LOCAL_POSITION_NED" and m.get_srcSystem() == system
+    ]
+    positions.sort()
+    stamps_ms = np.array([stamp for stamp, _ in positions], dtype=float)
+    xyz = np.array([position for _, position in positions])
+    differences = []
     for m in messages:
-        if m.get_type() == "LOCAL_POSITION_NED" and m.get_srcSystem() == system:
-            for ms in (m.time_boot_ms - 1, m.time_boot_ms, m.time_boot_ms + 1):
-                if ms in odometry_ms:
-                    return odometry_ms[ms], m
-    return None
+        if m.get_type() != "ODOMETRY" or m.get_srcSystem() != system or len(stamps_ms) < 2:
+            continue
+        stamp_ms = m.time_usec / 1000
+        after = int(np.searchsorted(stamps_ms, stamp_ms))
+        if not 0 < after < len(stamps_ms) or stamps_ms[after] - stamps_ms[after - 1] > 100:
+            continue
+        interpolated = [np.interp(stamp_ms, stamps_ms, xyz[:, axis]) for axis in range(3)]
+        differences.append(float(np.max(np.abs(np.array(interpolated) - (m.x, m.y, m.z)))))
+    return differences
 
 
 def check_arming_refused_before_ready(client: Client, system: int) -> None:
