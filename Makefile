@@ -26,23 +26,19 @@ demo: $(BIN)/.installed-run
 experiments: $(BIN)/.installed-run
 	$(BIN)/mavquad experiment all --out $(OUT)
 
-# The autopilot SITL tests (pytest -m autopilot) boot their SITLs beside the rest (30-45 s of
-# waiting), niced, then wait until the rest is done and .tests-running gone: they fly in real
-# time against SITLs that run in real time, and starved by the rest they tripped the guard.
+# The autopilot SITL flights (pytest -m autopilot) run after the rest, on a quiet machine: they
+# fly in real time against SITLs that run in real time, and flown beside the rest on two cores
+# they were starved until the guard tripped; their SITLs boot while the first of them runs.
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	touch $(CURDIR)/.tests-running
-	MAVQUAD_AUTOPILOT_FLIGHTS_AFTER=$(CURDIR)/.tests-running nice -n 10 \
-	  $(BIN)/python -m pytest -q -m autopilot > .pytest-autopilot.log 2>&1 & flights=$$!; \
-	$(BIN)/python -m pytest -q -m "not autopilot"; rest=$$?; rm -f $(CURDIR)/.tests-running; \
-	wait $$flights; autopilot=$$?; \
-	echo "--- the autopilot tests (pytest -m autopilot), flown after the rest:"; \
-	cat .pytest-autopilot.log; \
+	$(BIN)/python -m pytest -q -m "not autopilot"; rest=$$?; \
+	echo "--- the autopilot flights (pytest -m autopilot), after the rest:"; \
+	$(BIN)/python -m pytest -q -m autopilot; autopilot=$$?; \
 	[ $$rest -eq 0 ] && [ $$autopilot -eq 0 ]
 
 bench: $(BIN)/.installed
 	$(BIN)/python tools/bench_mpc.py --json
 
 clean:
-	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache .hypothesis .pytest-autopilot.log .tests-running
+	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache .hypothesis

@@ -144,26 +144,6 @@ def stop_all() -> None:
         _started.popitem()[1].stop()
 
 
-# `make test` names a file here that exists while the other tests run: the flights, real time
-# against SITLs that run in real time, wait until it is gone, so that they fly on a machine
-# those tests do not load (flown beside them, two cores starved the niced flights until the
-# guard tripped on tilts of 67 deg); the SITLs boot meanwhile
-FLY_AFTER_ENV = "MAVQUAD_AUTOPILOT_FLIGHTS_AFTER"
-FLY_AFTER_TIMEOUT_S = 3600.0
-
-
-def wait_for_a_quiet_machine() -> None:
-    """Return once the file $MAVQUAD_AUTOPILOT_FLIGHTS_AFTER names is gone (at once if unset)."""
-    marker = os.environ.get(FLY_AFTER_ENV)
-    if not marker:
-        return
-    deadline = time.monotonic() + FLY_AFTER_TIMEOUT_S
-    while Path(marker).exists():
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"{marker} still there after {FLY_AFTER_TIMEOUT_S:g} s")
-        time.sleep(0.5)
-
-
 def fly(sitl: AutopilotSitl, log_dir: Path, *args: str) -> subprocess.Popen:
     """`mavquad fly` against sitl with its vehicle file, logging in log_dir."""
     kind = sitl.kind

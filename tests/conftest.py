@@ -1,5 +1,5 @@
-"""The autopilot SITLs, booted as soon as the tests that fly them are collected, and their tests
-held until the machine is quiet (the markers are registered in pyproject.toml)."""
+"""The autopilot SITLs, booted as soon as the tests that fly them are collected (the markers
+are registered in pyproject.toml)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ _MODULES = {"test_ardupilot.py": "ardupilot", "test_px4.py": "px4"}
 
 def pytest_collection_finish(session):
     """Boot the SITLs the selected autopilot tests fly now: their 30-45 s boots overlap the
-    other tests."""
+    tests that run first."""
     if session.config.option.collectonly:
         return
     wanted = {
@@ -23,10 +23,9 @@ def pytest_collection_finish(session):
         autopilots.start_early(name)
 
 
-def pytest_runtest_setup(item):
-    """An autopilot test runs once the machine is quiet (`autopilots.wait_for_a_quiet_machine`)."""
-    if item.get_closest_marker("autopilot") is not None:
-        autopilots.wait_for_a_quiet_machine()
+def pytest_collection_modifyitems(config, items):
+    """The PX4 profile's own-boot test first: the SITLs the flights need boot meanwhile."""
+    items.sort(key=lambda item: item.name != "test_px4_sitl_passes_the_same_checks")
 
 
 def pytest_sessionfinish(session):
