@@ -50,6 +50,7 @@ class FakeAutopilot(threading.Thread):
         nan_after_s=None,
         jump_after_s=None,
         drift_until_s=None,
+        silent_for_s=0.0,
     ):
         super().__init__(daemon=True)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -66,6 +67,7 @@ class FakeAutopilot(threading.Thread):
         self.jump_after_s = jump_after_s  # (s after arming, m): its reported x jumps by m
         # (s after the first contact, m/s): until then, disarmed, its estimate moves north
         self.drift_until_s = drift_until_s
+        self.silent_for_s = silent_for_s  # after the first contact: heartbeats, no telemetry
         self.contact_s: float | None = None
         self.armed = False
         self.armed_at: float | None = None
@@ -115,6 +117,8 @@ class FakeAutopilot(threading.Thread):
                 due = now + LOCKSTEP_TIMEOUT_S if self.lockstep else t0 + self.tick * self.period_s
 
     def paused(self, now: float) -> bool:
+        if self.contact_s is None or now - self.contact_s < self.silent_for_s:
+            return True
         if self.pause_after_arm is None or self.armed_at is None:
             return False
         after, length = self.pause_after_arm
@@ -384,8 +388,9 @@ def test_an_estimate_that_jumps_moves_the_plan_not_the_vehicle(tmp_path):
 
 def test_no_take_off_while_the_estimate_moves_on_the_ground(tmp_path):
     """The estimate says 0.6 m/s north while the vehicle stands (PX4 SIH's EKF2 did): mavquad
-    waits, saying so, and arms only once the estimate is at rest."""
-    with FakeAutopilot(drift_until_s=(6.0, 0.6)) as fake:
+    waits, saying so, and arms only once the estimate is at rest (its telemetry starts 1 s
+    after its heartbeat, as a booting autopilot's does)."""
+    with FakeAutopilot(drift_until_s=(6.0, 0.6), silent_for_s=1.0) as fake:
         code, _, err = finish(fly(fake.port, "--duration", "2", log_dir=tmp_path))
         assert fake.armed_at is not None and fake.armed_at - fake.contact_s > 6.0
     assert code == 0, err

@@ -409,12 +409,11 @@ class Flight:
         samples = ("ODOMETRY or " if ap.odometry else "") + "ATTITUDE and LOCAL_POSITION_NED"
         while True:
             now = time.monotonic()
-            speed_mps = float(np.linalg.norm(telemetry.sample.state[6:9]))
             if telemetry.stale(now):
                 awaited = f"position estimate ({samples})"
             elif prearm and ap.prearm_check and not telemetry.ready_to_arm:
                 awaited = "pre-arm checks (SYS_STATUS)"
-            elif not telemetry.armed and not speed_mps < AT_REST_SPEED_MPS:
+            elif not telemetry.armed and not (speed_mps := self._speed_mps()) < AT_REST_SPEED_MPS:
                 awaited = (
                     f"estimate to come to rest on the ground (it says {speed_mps:.2f} m/s; "
                     f"< {AT_REST_SPEED_MPS:g} m/s to take off)"
@@ -428,6 +427,10 @@ class Flight:
                 )
             self.progress(f"the vehicle's {awaited}", waited_s, READY_TIMEOUT_S)
             await asyncio.sleep(SUPERVISOR_PERIOD_S)
+
+    def _speed_mps(self) -> float:
+        """The speed of the latest sample's velocity estimate (a fresh sample exists)."""
+        return float(np.linalg.norm(self.telemetry.sample.state[6:9]))
 
     def _check_rate(self, since: tuple[float, int]) -> None:
         """Samples per second since (time.monotonic(), seq): warn if far below the loop rate
