@@ -26,19 +26,28 @@ demo: $(BIN)/.installed-run
 experiments: $(BIN)/.installed-run
 	$(BIN)/mavquad experiment all --out $(OUT)
 
-# The autopilot SITL flights (pytest -m autopilot) run after the rest, on a quiet machine: they
-# fly in real time against SITLs that run in real time, and flown beside the rest on two cores
-# they were starved until the guard tripped; their SITLs boot while the first of them runs.
+# The autopilot SITL tests (pytest -m autopilot) run after the rest, on a quiet machine: they fly
+# in real time against SITLs that run in real time, and flown beside the rest on two cores they
+# were starved until the guard tripped. ArduPilot, PX4 and the PX4 profile (its own PX4 boot)
+# are independent: their three sessions run at once, each booting its SITL at collection.
+AUTOPILOT_MODULES := ardupilot px4 px4_profile
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -q -m "not autopilot"; rest=$$?; \
-	echo "--- the autopilot flights (pytest -m autopilot), after the rest:"; \
-	$(BIN)/python -m pytest -q -m autopilot; autopilot=$$?; \
+	pids=""; for module in $(AUTOPILOT_MODULES); do \
+	  $(BIN)/python -m pytest -q -m autopilot tests/test_$$module.py \
+	    > .pytest-$$module.log 2>&1 & pids="$$pids $$!"; \
+	done; \
+	autopilot=0; for pid in $$pids; do wait $$pid || autopilot=1; done; \
+	for module in $(AUTOPILOT_MODULES); do \
+	  echo "--- the $$module SITL tests (pytest -m autopilot tests/test_$$module.py):"; \
+	  cat .pytest-$$module.log; \
+	done; \
 	[ $$rest -eq 0 ] && [ $$autopilot -eq 0 ]
 
 bench: $(BIN)/.installed
 	$(BIN)/python tools/bench_mpc.py --json
 
 clean:
-	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache .hypothesis
+	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache .hypothesis .pytest-*.log

@@ -11,7 +11,7 @@ _MODULES = {"test_ardupilot.py": "ardupilot", "test_px4.py": "px4"}
 
 def pytest_collection_finish(session):
     """Boot the SITLs the selected autopilot tests fly now: their 30-45 s boots overlap the
-    tests that run first."""
+    tests that run before them."""
     if session.config.option.collectonly:
         return
     wanted = {
@@ -21,11 +21,6 @@ def pytest_collection_finish(session):
     }
     for name in sorted(wanted - {None}):
         autopilots.start_early(name)
-
-
-def pytest_collection_modifyitems(config, items):
-    """The PX4 profile's own-boot test first: the SITLs the flights need boot meanwhile."""
-    items.sort(key=lambda item: item.name != "test_px4_sitl_passes_the_same_checks")
 
 
 def pytest_sessionfinish(session):
