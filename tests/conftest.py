@@ -10,8 +10,8 @@ _MODULES = {"test_ardupilot.py": "ardupilot", "test_px4.py": "px4"}
 
 
 def pytest_collection_finish(session):
-    """Boot the SITLs the selected autopilot tests fly now: their 30-45 s boots overlap the
-    tests that run before them."""
+    """Boot the SITLs the selected autopilot tests fly now: in one plain `pytest` run their
+    30-45 s boots overlap the tests before theirs (`make test` runs one session per SITL)."""
     if session.config.option.collectonly:
         return
     wanted = {

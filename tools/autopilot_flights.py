@@ -3,6 +3,7 @@
     python tools/autopilot_flights.py --json     # ~10 min: both SITLs, MPC / LQR x rates /
                                                  # attitude, and their own controllers
     python tools/autopilot_flights.py --autopilots ardupilot --controllers mpc --outputs rates
+    python tools/autopilot_flights.py --markdown --from-json run.json  # the README's tables
 
 For each autopilot SITL (../shared or $MAVQUAD_ARDUPILOT_DIR / $MAVQUAD_PX4_DIR, booted once by
 tests/autopilots.py): `mavquad fly --trajectory demo` (take-off, the paper's step, a helix r = 1
@@ -417,13 +418,57 @@ def table(results: dict) -> str:
     return "\n".join(lines)
 
 
-def _num(value, digits: int) -> str:
-    return "n/a" if value is None else f"{value:.{digits}f}"
+OWN_CONTROLLER = {"ardupilot": "ArduPilot's own (GUIDED)", "px4": "PX4's own (OFFBOARD position)"}
+TITLES = {"ardupilot": "ArduPilot SITL", "px4": "PX4 SITL (SIH)"}
+
+
+def markdown(results: dict) -> str:
+    """The README's tables: one per autopilot, a row per flight ("—": not settled)."""
+    tables = []
+    for name, flights in results.items():
+        lines = [
+            f"| {TITLES[name]} | helix RMSE, estimate / truth | step overshoot x, y: estimate / "
+            "truth | step settle x / y (estimate) |",
+            "|---|---|---|---|",
+        ]
+        for who, flight in flights.items():
+            controller, _, output = who.partition(" ")
+            label = (
+                OWN_CONTROLLER[name] if who == "own" else f"mavquad {controller.upper()}, {output}"
+            )
+            if "estimate" not in flight:
+                reason = "; ".join(flight.get("error", [])) or flight
+                lines.append(
+                    f"| {label} | not flown to the end (exit {flight.get('exit')}): {reason} | | |"
+                )
+                continue
+            est, truth = flight["estimate"], flight["truth"]
+
+            def overshoot(m):
+                return ", ".join(_num(m["step"][a]["overshoot_pct"], 1, "—") for a in "xy")
+
+            helix = " / ".join(
+                _num(m["helix_rmse_m"] and m["helix_rmse_m"] * 100, 1) for m in (est, truth)
+            )
+            settle = " / ".join(_num(est["step"][a]["settle_s"], 2, "—") for a in "xy")
+            lines.append(
+                f"| {label} | {helix} cm | {overshoot(est)} / {overshoot(truth)} % | {settle} s |"
+            )
+        tables.append("\n".join(lines))
+    return "\n\n".join(tables)
+
+
+def _num(value, digits: int, missing: str = "n/a") -> str:
+    return missing if value is None else f"{value:.{digits}f}"
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--markdown", action="store_true", help="print the README's tables")
+    parser.add_argument(
+        "--from-json", metavar="FILE", help="format a saved --json run instead of flying"
+    )
     parser.add_argument("--autopilots", default="ardupilot,px4")
     parser.add_argument("--controllers", default="mpc,lqr")
     parser.add_argument("--outputs", default="rates,attitude", help="setpoint messages to fly")
@@ -438,10 +483,15 @@ def main() -> int:
     outputs = args.outputs.split(",")
     if unknown := set(outputs) - {"rates", "attitude"}:
         parser.error(f"unknown output(s) {', '.join(sorted(unknown))}: rates, attitude")
-    with tempfile.TemporaryDirectory(prefix="autopilot-flights-") as scratch:
-        out = Path(args.out or scratch)
-        results = run(names, controllers, outputs, out)
-    print(json.dumps(results, indent=2) if args.json else table(results))
+    if args.from_json:
+        results = json.loads(Path(args.from_json).read_text())
+    else:
+        with tempfile.TemporaryDirectory(prefix="autopilot-flights-") as scratch:
+            results = run(names, controllers, outputs, Path(args.out or scratch))
+    if args.json:
+        print(json.dumps(results, indent=2))
+    else:
+        print(markdown(results) if args.markdown else table(results))
     return 0
 
 

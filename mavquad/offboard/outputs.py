@@ -88,6 +88,9 @@ _IGNORE_ATTITUDE = mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 _IDENTITY = (1.0, 0.0, 0.0, 0.0)
 _CONTROLS_MIN = np.array([-1.0, -1.0, -1.0, 0.0])  # roll, pitch, yaw torque; thrust
 
+# the autopilots whose HEARTBEAT custom modes pymavlink names
+NAMED_BY_PYMAVLINK = (mavlink2.MAV_AUTOPILOT_PX4, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
+
 
 @dataclass(frozen=True)
 class Autopilot:
@@ -125,10 +128,6 @@ class Autopilot:
         if heartbeat.autopilot in NAMED_BY_PYMAVLINK:
             return mode_string_v10(heartbeat)
         return f"mode {heartbeat.custom_mode}"
-
-
-# the autopilots whose HEARTBEAT custom modes pymavlink names
-NAMED_BY_PYMAVLINK = (mavlink2.MAV_AUTOPILOT_PX4, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
 
 
 _GENERIC, _ARDUCOPTER = GENERIC_MODES, ARDUCOPTER_MODES
