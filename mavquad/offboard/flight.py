@@ -548,8 +548,10 @@ class Flight:
         sample = self.telemetry.sample
         self.home = sample.state[:3].copy()
         self.mission = self._mission(sample.state[5])
-        self.loop.start()
+        # the plan first, then its clock: building it (~0.1-0.3 s) holds the event loop, and a
+        # clock started before would put the take-off that far into its ramp, skipped ticks
         self.loop.replan(self.mission)
+        self.loop.start()
 
     async def _arm(self) -> None:
         result = await self._command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1,), ARM_TIMEOUT_S)
