@@ -80,6 +80,17 @@ def test_terminal_line_is_rewritten_in_place_each_second():
     assert stream.getvalue().endswith("\n")
 
 
+def test_a_wait_whose_text_changes_is_one_wait_by_its_key():
+    stream = io.StringIO()
+    progress = Progress(stream)
+    for tenth in range(0, 101):  # 10 s, the speed told changing every poll
+        progress(f"the estimate to rest (it says {tenth / 100:.2f} m/s)", tenth / 10, 60.0, "rest")
+    assert stream.getvalue().splitlines() == [
+        "mavquad: waiting for the estimate to rest (it says 0.50 m/s): 5 s of 60 s",
+        "mavquad: waiting for the estimate to rest (it says 1.00 m/s): 10 s of 60 s",
+    ]
+
+
 def test_quiet_shows_nothing():
     stream = Terminal()
     line = StatusLine(stream, quiet=True)

@@ -92,20 +92,23 @@ def progress_text(what: str, waited_s: float, timeout_s: float) -> str:
 
 class Progress:
     """`progress(what, waited_s, timeout_s)`: a line for a long wait, at most one per
-    PROGRESS_PERIOD_S of it, the first after PROGRESS_PERIOD_S (short waits stay silent)."""
+    PROGRESS_PERIOD_S of it, the first after PROGRESS_PERIOD_S (short waits stay silent).
+    A wait is known by its key, what unless told: a text that changes as it goes (a speed it
+    reports) is still one wait."""
 
     def __init__(self, stream: TextIO | None = None, quiet: bool = False):
         self.stream, self.quiet = stream, quiet
         self._next_s: dict[str, float] = {}  # per wait: the waited time of its next line
 
-    def __call__(self, what: str, waited_s: float, timeout_s: float) -> None:
-        due_s = self._next_s.get(what, PROGRESS_PERIOD_S)
+    def __call__(self, what: str, waited_s: float, timeout_s: float, key: str = "") -> None:
+        key = key or what
+        due_s = self._next_s.get(key, PROGRESS_PERIOD_S)
         if waited_s < due_s - PROGRESS_PERIOD_S:  # waited less than last time: a new wait
             due_s = PROGRESS_PERIOD_S
         if self.quiet or waited_s < due_s:
-            self._next_s[what] = due_s
+            self._next_s[key] = due_s
             return
-        self._next_s[what] = waited_s + PROGRESS_PERIOD_S
+        self._next_s[key] = waited_s + PROGRESS_PERIOD_S
         stream = self.stream if self.stream is not None else sys.stderr
         print(progress_text(what, waited_s, timeout_s), file=stream, flush=True)
 
