@@ -27,6 +27,7 @@ from mavquad.analysis.flightlog import read_csv
 from mavquad.core.dynamics import hover_wrench
 from mavquad.core.mixer import Mixer
 from mavquad.core.vehicle import load_vehicle
+from mavquad.offboard.flight import AT_REST_HOLD_S
 from mavquad.offboard.loop import FLIGHT_COLUMNS
 from mavquad.planning.trajectories import LANDING_BELOW_M
 from mavquad.sim.physics import Plant
@@ -265,6 +266,8 @@ def test_step_flight_writes_csv_tlog_and_metrics(tmp_path):
     log = read_csv(tmp_path / "flight.csv")
     assert tuple(log) == FLIGHT_COLUMNS
     assert len(log["t"]) > 500
+    # the plan's clock starts at the flight's first tick: none was skipped while it was built
+    assert log["t"][0] == 0.0, log["t"][:3]
     assert np.all(np.diff(log["t"]) > 0)
     assert log["z"].min() < -1.9  # took off 1 m, stepped 1 m up
     metrics = json.loads((tmp_path / "metrics.json").read_text())["flight"]
@@ -388,15 +391,23 @@ def test_an_estimate_that_jumps_moves_the_plan_not_the_vehicle(tmp_path):
 
 def test_no_take_off_while_the_estimate_moves_on_the_ground(tmp_path):
     """The estimate says 0.6 m/s north while the vehicle stands (PX4 SIH's EKF2 did): mavquad
-    waits, saying so, and arms only once the estimate is at rest (its telemetry starts 1 s
-    after its heartbeat, as a booting autopilot's does)."""
+    waits, saying so, and arms only once the estimate has been at rest for AT_REST_HOLD_S (its
+    telemetry starts 1 s after its heartbeat, as a booting autopilot's does)."""
     with FakeAutopilot(drift_until_s=(6.0, 0.6), silent_for_s=1.0) as fake:
         code, _, err = finish(fly(fake.port, "--duration", "2", log_dir=tmp_path))
-        assert fake.armed_at is not None and fake.armed_at - fake.contact_s > 6.0
+        # at rest from 6 s on; without the hold it would arm after the 1 s of setpoints first
+        assert fake.armed_at is not None and fake.armed_at - fake.contact_s > 6.0 + AT_REST_HOLD_S
+        # and until it arms, whatever the estimate says, no torque and no thrust is asked for
+        before = [
+            m.controls[:4]
+            for t, m in fake.messages("SET_ACTUATOR_CONTROL_TARGET")
+            if t < fake.armed_at
+        ]
+    assert len(before) > 100 and not np.any(before)
     assert code == 0, err
     assert (
-        "mavquad: waiting for the vehicle's estimate to come to rest on the ground (it says "
-        "0.60 m/s; < 0.2 m/s to take off): 5 s of 120 s"
+        "mavquad: waiting for the vehicle's estimate to rest on the ground (it says 0.60 m/s; "
+        "< 0.2 m/s to take off): 5 s of 120 s"
     ) in err.splitlines()
 
 

@@ -15,10 +15,12 @@ reset (`Sample.reset`), or one that jumped farther than the guard's jump limit f
 restarts the estimator there (its step is no motion to fuse) and, in flight, moves the plan by
 the step, so that the vehicle itself stays where it is; too many such steps trip the guard.
 
-Until `start` the loop holds the plan's first sample (at rest where the vehicle is) and logs
-nothing; `start` re-initializes the estimator at the latest measurement and starts the plan's
-clock.  While telemetry is stale the output's safe command goes out instead; when samples
-return the estimator is re-initialized at the first of them.
+Until `start` the loop sends the output's idle command (level, no thrust), runs no controller
+and logs nothing: a controller run on the ground, against an estimate that wanders there, asked
+a PX4 for 5 rad/s of roll at 0.8 thrust, which it flew for the moment it was armed before the
+plan started, and tipped.  `start` initializes the estimator at the latest measurement and
+starts the plan's clock.  While telemetry is stale in flight the output's safe command goes
+out instead; when samples return the estimator is re-initialized at the first of them.
 
 Delay compensation: each sample is placed at the tick it was taken at (lockstep: its
 time_boot_ms; real time: its time_boot_ms on our clock, `Telemetry.fastest_arrival_s`, less half
@@ -161,15 +163,23 @@ class ControlLoop:
     def start(self) -> None:
         """Start the plan's clock at the next tick, from a fresh estimate of the latest sample."""
         self._restart_estimator(self.telemetry.sample)
-        self.plan.start_tick = self._first_tick = self._k + 1
+        self.plan.start_tick = self._first_tick = self._next_tick()
         self.tick.guard = self.guard
         self.stats.started_s = time.monotonic()
 
     def replan(self, trajectory) -> None:
         """Fly trajectory from the next tick on (its t = 0), e.g. a landing from here."""
         plan = self._plan(trajectory)
-        plan.start_tick = self._k + 1
+        plan.start_tick = self._next_tick()
         self.tick.plan = plan
+
+    def _next_tick(self) -> int:
+        """The next tick the loop runs: the one after the last, or in real time the first whose
+        window is still open (building a plan holds the event loop for 0.1-0.3 s: a clock that
+        started before would skip its first ticks)."""
+        if self.lockstep:
+            return self._k + 1
+        return max(self._k + 1, int((time.monotonic() - self._t0) / self.period_s - WAIT_LATE))
 
     def stop(self) -> None:
         self._stopped = True
@@ -218,6 +228,7 @@ class ControlLoop:
         """Start the estimate at sample, which counts as used (not fused again)."""
         self.estimator.restart(sample.state, min(self._taken_at(sample), self._k))
         self._seq = sample.seq
+        self._estimate_ned = sample.state[:3].copy()
 
     def _boot_ticks(self, sample: Sample) -> float:
         """Lockstep: periods of the vehicle's time since tick 0 (a whole number if in step)."""
@@ -267,9 +278,10 @@ class ControlLoop:
             now = time.monotonic()
             behind = int((now - self._t0) / period - WAIT_LATE) - k
             if behind > 0:  # ticks never run (the vehicle held the last setpoint)
-                if self.flying:
-                    self.stats.skipped_ticks += behind
-                    self.stats.missed_deadlines += behind
+                if self.flying:  # those of the flight
+                    skipped = k + behind - max(k, self._first_tick)
+                    self.stats.skipped_ticks += skipped
+                    self.stats.missed_deadlines += skipped
                 k += behind
                 due = self._t0 + k * period
             self._k = k
@@ -307,6 +319,9 @@ class ControlLoop:
         """Estimate, look up the reference window, solve, send the setpoint stamped time_us."""
         cpu_s = time.thread_time()
         sample = self.telemetry.sample
+        if not self.flying:
+            self._idle(time_us)
+            return
         if self.telemetry.stale(now):
             self._blind(time_us)
             self._log(sample, None, cpu_s, late_s, math.nan)
@@ -342,16 +357,13 @@ class ControlLoop:
     def _follow_estimator_steps(self, sample: Sample) -> None:
         """The vehicle's estimator reset (its reset counter), or its position jumped farther
         from ours than the guard's jump limit: the estimate stepped, the vehicle did not move.
-        Our estimator restarts at the sample and, in flight, the plan moves with the step; more
-        than MAX_JUMPS of them within JUMP_WINDOW_S is an estimator not to fly on: the guard
-        trips."""
+        Our estimator restarts at the sample and the plan moves with the step; more than
+        MAX_JUMPS of them within JUMP_WINDOW_S is an estimator not to fly on: the guard trips."""
         step = sample.state[:3] - self._estimate_ned
         jumped = self.guard is not None and np.linalg.norm(step) > self.guard.limits.jump_m
-        if not (sample.reset or (jumped and self.flying)):
+        if not (sample.reset or jumped):
             return
         self._restart_estimator(sample)
-        if not self.flying:
-            return  # on the ground: the plan's origin is taken at take-off
         self.plan.offset_ned = self.plan.offset_ned + step
         kind = "reset" if sample.reset else "jumped"
         size_m = float(np.linalg.norm(step))
@@ -365,11 +377,21 @@ class ControlLoop:
             warn(f"guard: {self.trip}: handing the vehicle to the autopilot")
             self.stop()
 
+    def _idle(self, time_us: int) -> None:
+        """On the ground before `start`: send the idle command."""
+        self.output.send_idle(float(self.telemetry.sample.state[5]), time_us)
+        self.sent += 1
+        self.estimator.sent(self._k, np.zeros(4))
+
     def _blind(self, time_us: int) -> None:
-        """Stale telemetry: send the safe command; warn once per episode."""
+        """Stale telemetry: send the safe command (before `start` the idle one); warn once per
+        episode."""
+        if not self.flying:
+            self._idle(time_us)
+            return
         if self._stale_since is None:
             self._stale_since = self.telemetry.sample.arrival_s  # the last sample seen
-            self.stats.stale_episodes += self.flying
+            self.stats.stale_episodes += 1
             warn(f"telemetry stale (> {STALE_S:g} s): sending hover thrust, level")
         self.ref_state = self.plan.state_at(self._k + self.uplink_ticks)
         self.output.send_safe(float(self.telemetry.sample.state[5]), time_us)
@@ -379,8 +401,6 @@ class ControlLoop:
     def _log(
         self, sample, out: ControlOutput | None, cpu_s: float, late_s, latency_s, stages_ms=None
     ):
-        if not self.flying:
-            return
         work_s = time.thread_time() - cpu_s
         stats = self.stats
         stats.ticks += 1

@@ -222,6 +222,10 @@ class Output:
         """Hover thrust and level (or no torque): what to send while blind."""
         raise NotImplementedError
 
+    def send_idle(self, yaw_rad: float, time_us: int) -> None:
+        """No thrust and level (or no torque): what to send on the ground before take-off."""
+        raise NotImplementedError
+
 
 class ActuatorOutput(Output):
     """SET_ACTUATOR_CONTROL_TARGET group 0: normalized torques and thrust."""
@@ -233,6 +237,9 @@ class ActuatorOutput(Output):
 
     def send_safe(self, yaw_rad: float, time_us: int) -> None:
         self._controls(self.hover_controls, time_us)
+
+    def send_idle(self, yaw_rad: float, time_us: int) -> None:
+        self._controls(np.zeros(4), time_us)
 
     def _controls(self, controls: np.ndarray, time_us: int) -> None:
         # the message's ranges (a saturated wrench is inside them but for rounding)
@@ -246,11 +253,18 @@ class ActuatorOutput(Output):
 
 
 class AttitudeTargetOutput(Output):
-    """SET_ATTITUDE_TARGET, level at hover thrust when blind; subclasses choose what to fly."""
+    """SET_ATTITUDE_TARGET, level at hover thrust when blind and at none on the ground before
+    take-off; subclasses choose what to fly."""
 
     def send_safe(self, yaw_rad: float, time_us: int) -> None:
+        self._send_level(yaw_rad, float(self.hover_controls[3]), time_us)
+
+    def send_idle(self, yaw_rad: float, time_us: int) -> None:
+        self._send_level(yaw_rad, 0.0, time_us)
+
+    def _send_level(self, yaw_rad: float, thrust: float, time_us: int) -> None:
         level = quaternion_from_euler(0.0, 0.0, yaw_rad)
-        self._send(time_us, _IGNORE_RATES, level, (0.0, 0.0, 0.0), float(self.hover_controls[3]))
+        self._send(time_us, _IGNORE_RATES, level, (0.0, 0.0, 0.0), thrust)
 
     def _send(self, time_us, type_mask, q, rates, thrust) -> None:
         thrust = min(1.0, max(0.0, thrust))  # the message's range; rounding may leave it
