@@ -20,7 +20,7 @@ from autopilots import PX4
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavquad.core.frames import quaternion_from_euler
-from mavquad.mavlink.telemetry import Telemetry
+from mavquad.mavlink.telemetry import AT_REST_SPEED_MPS, Telemetry
 
 flies_px4 = pytest.mark.skipif(PX4.folder() is None, reason=PX4.skip_reason())
 FLIGHT_TIMEOUT_S = 240.0  # readiness: ~25 s after the boot, 5-15 s again after a landing
@@ -109,6 +109,28 @@ def test_a_reset_counter_change_marks_the_sample_and_is_kept_with_its_step():
     assert reset.step_m == pytest.approx(0.5)
     telemetry.handle(odometry(1060, (0.3, 0.4, -1.0), (0, 0, 0), (0, 0, 0), ned, reset_counter=8))
     assert not telemetry.sample.reset and len(telemetry.resets) == 1
+
+
+def test_the_estimate_is_at_rest_since_its_last_motion_or_reset():
+    """The take-off waits on at_rest_for_s: a sample moving at AT_REST_SPEED_MPS or the first
+    after a reset is not at rest, and the time at rest counts from the next one."""
+    now = [10.0]
+    telemetry = Telemetry(PX4.system_id, clock=lambda: now[0])
+    telemetry.odometry = True
+    ned = mavlink2.MAV_FRAME_LOCAL_NED
+
+    def at(t_s, velocity=(0.0, 0.0, 0.0), reset_counter=3):
+        now[0] = t_s
+        ms = round(t_s * 1000)
+        telemetry.handle(odometry(ms, (0, 0, 0), (0, 0, 0), velocity, ned, reset_counter))
+        return telemetry.at_rest_for_s(t_s + 0.1)
+
+    assert at(10.0) == pytest.approx(0.1)  # from the first sample on
+    assert at(10.5, (0.1, 0.1, 0.0)) == pytest.approx(0.6)  # 0.14 m/s is at rest
+    assert at(11.0, (0.0, AT_REST_SPEED_MPS, 0.0)) is None
+    assert at(11.5) == pytest.approx(0.1)
+    assert at(12.0, reset_counter=4) is None
+    assert at(12.5, reset_counter=4) == pytest.approx(0.1)
 
 
 def test_integer_parameters_are_bit_cast_by_px4_not_by_ardupilot():

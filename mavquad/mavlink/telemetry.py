@@ -41,6 +41,9 @@ LANDED_Z_TOLERANCE_M = 0.03  # within this of the ground (NED z) ...
 LANDED_SPEED_MPS = 0.05  # ... and slower than this vertically ...
 LANDED_HOLD_S = 0.5  # ... for this long counts as landed, when the vehicle does not say
 LANDED_STATE_FRESH_S = 1.0  # an EXTENDED_SYS_STATE older than this is not believed
+# a take-off on an estimate that moves while the vehicle stands (PX4 SIH's EKF2 said 0.6 m/s
+# once) fights motion that is not there: it tipped a PX4 over to 70 deg
+AT_REST_SPEED_MPS = 0.2  # a sample slower than this (and not after a reset) is at rest
 RESTART_BACKSTEP_MS = 1000  # time_boot_ms going back by more than this: the vehicle restarted
 ROUND_TRIPS_KEPT = 5  # TIMESYNC round trips the delay estimate is the lowest of
 TIMESYNC_REQUESTS_KEPT = 8  # our latest TIMESYNC requests (ts1, ns) an answer may match
@@ -86,6 +89,7 @@ class Telemetry:
         self.landed_state = mavlink2.MAV_LANDED_STATE_UNDEFINED
         self._landed_state_s = -float("inf")  # when landed_state arrived
         self.sample: Sample | None = None
+        self._at_rest_since_s: float | None = None  # every sample since was at rest
         self._attitude = self._position = None
         self._fresh_attitude = self._fresh_position = False
         self._new_heartbeat = asyncio.Event()
@@ -252,6 +256,10 @@ class Telemetry:
             if restarted or self.stale(now):
                 self._transits_s.clear()  # after a pause the vehicle's clock may have moved
         self.sample = Sample(state, stamp, now, seq, reset)
+        if reset or not np.linalg.norm(state[6:9]) < AT_REST_SPEED_MPS:
+            self._at_rest_since_s = None
+        elif self._at_rest_since_s is None:
+            self._at_rest_since_s = now
         self._transits_s.append(now - stamp / 1e3)
         self._new_sample.set()
 
@@ -286,6 +294,11 @@ class Telemetry:
         waiter = asyncio.get_running_loop().create_future()
         self._acks[command] = waiter
         return waiter
+
+    def at_rest_for_s(self, now_s: float) -> float | None:
+        """How long every sample up to now_s has been at rest (slower than AT_REST_SPEED_MPS,
+        not the first after an estimator reset); None if the latest is not."""
+        return None if self._at_rest_since_s is None else now_s - self._at_rest_since_s
 
     def stale(self, now_s: float) -> bool:
         """No sample yet, or the latest is older than STALE_S."""

@@ -67,7 +67,12 @@ from mavquad.core.frames import tilt_rad
 from mavquad.heap import freeze_heap
 from mavquad.mavlink.commands import command_long, result_name
 from mavquad.mavlink.link import MavLink
-from mavquad.mavlink.telemetry import AUTOPILOT_COMPONENT, ONBOARD_COMPONENT, Telemetry
+from mavquad.mavlink.telemetry import (
+    AT_REST_SPEED_MPS,
+    AUTOPILOT_COMPONENT,
+    ONBOARD_COMPONENT,
+    Telemetry,
+)
 from mavquad.offboard.loop import FLIGHT_COLUMNS, ControlLoop, warn
 from mavquad.offboard.outputs import Autopilot, autopilot_for, make_output
 from mavquad.offboard.recorder import CsvRecorder
@@ -87,9 +92,10 @@ ARM_TIMEOUT_S = 3.5  # 8 tries (0.25 s, then every 0.5 s): on a link losing 20 %
 # one try in three goes unanswered, and all eight about once in 3000
 STREAM_ACK_TIMEOUT_S = 1.0  # SET_MESSAGE_INTERVAL is only a request: no ACK is not an error
 PARAM_TIMEOUT_S = 1.0  # for the parameters asked for; those untold take their defaults
-# a take-off on an estimate that moves while the vehicle stands (PX4 SIH's EKF2 said 0.6 m/s
-# once) fights motion that is not there: it tipped a PX4 over to 70 deg
-AT_REST_SPEED_MPS = 0.2
+# at arming the estimate must have been at rest (AT_REST_SPEED_MPS, no estimator reset) so long:
+# PX4 SIH's EKF2 once reset by 66 m on the ground, slowed below that speed for a moment and
+# reset thrice more in the first 4 s of a take-off that tipped over
+AT_REST_HOLD_S = 2.0
 READY_TIMEOUT_S = 120.0  # for position and pre-arm readiness (ArduPilot SITL: ~42 s, PX4 ~35 s)
 RATE_SHARE_MIN = 0.8  # samples/s (counted while setpoints stream before arming) below this
 # share of the loop rate are warned about
@@ -398,10 +404,10 @@ class Flight:
                 EXIT_USAGE,
             )
 
-    async def _wait_ready(self, prearm: bool) -> None:
+    async def _wait_ready(self, prearm: bool, rest_s: float = 0.0) -> None:
         """Wait for a position estimate (fresh samples), with prearm the autopilot's pre-arm
-        readiness if it reports one, and, disarmed, an estimate at rest (AT_REST_SPEED_MPS); say
-        on stderr what is awaited now and then (Progress).
+        readiness if it reports one, and, disarmed, an estimate at rest (AT_REST_SPEED_MPS, no
+        estimator reset) for rest_s; say on stderr what is awaited now and then (Progress).
         PX4 judges readiness in its current mode: disarmed in AUTO.LAND or in OFFBOARD (where
         its last flight may have left it) it is never ready, or only while setpoints stream."""
         telemetry, ap = self.telemetry, self.autopilot
@@ -410,13 +416,15 @@ class Flight:
         while True:
             now = time.monotonic()
             if telemetry.stale(now):
-                awaited = f"position estimate ({samples})"
+                awaited = key = f"position estimate ({samples})"
             elif prearm and ap.prearm_check and not telemetry.ready_to_arm:
-                awaited = "pre-arm checks (SYS_STATUS)"
-            elif not telemetry.armed and not (speed_mps := self._speed_mps()) < AT_REST_SPEED_MPS:
+                awaited = key = "pre-arm checks (SYS_STATUS)"
+            elif not telemetry.armed and not self._at_rest(now, rest_s):
+                held = f" for {rest_s:g} s, with no estimator reset," if rest_s else ""
+                key = "estimate to rest"
                 awaited = (
-                    f"estimate to come to rest on the ground (it says {speed_mps:.2f} m/s; "
-                    f"< {AT_REST_SPEED_MPS:g} m/s to take off)"
+                    f"estimate to rest on the ground (it says {self._speed_mps():.2f} m/s; "
+                    f"< {AT_REST_SPEED_MPS:g} m/s{held} to take off)"
                 )
             else:
                 return
@@ -425,8 +433,13 @@ class Flight:
                 raise FlightError(
                     f"the vehicle's {awaited} did not come within {READY_TIMEOUT_S:g} s"
                 )
-            self.progress(f"the vehicle's {awaited}", waited_s, READY_TIMEOUT_S)
+            self.progress(f"the vehicle's {awaited}", waited_s, READY_TIMEOUT_S, key)
             await asyncio.sleep(SUPERVISOR_PERIOD_S)
+
+    def _at_rest(self, now_s: float, rest_s: float) -> bool:
+        """The estimate has been at rest for rest_s up to now_s (0: the latest sample is)."""
+        rest_for_s = self.telemetry.at_rest_for_s(now_s)
+        return rest_for_s is not None and rest_for_s >= rest_s
 
     def _speed_mps(self) -> float:
         """The speed of the latest sample's velocity estimate (a fresh sample exists)."""
@@ -533,7 +546,7 @@ class Flight:
             )
         if not self.autopilot.arm_first:
             await self._set_mode()
-        await self._before_take_off(self._wait_ready(prearm=True))
+        await self._before_take_off(self._wait_ready(prearm=True, rest_s=AT_REST_HOLD_S))
         await self._arm()
         if self.autopilot.arm_first:
             try:
