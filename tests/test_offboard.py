@@ -390,10 +390,11 @@ def test_an_estimate_that_jumps_moves_the_plan_not_the_vehicle(tmp_path):
 
 
 def test_no_take_off_while_the_estimate_moves_on_the_ground(tmp_path):
-    """The estimate says 0.6 m/s north while the vehicle stands (PX4 SIH's EKF2 did): mavquad
-    waits, saying so, and arms only once the estimate has been at rest for AT_REST_HOLD_S (its
-    telemetry starts 1 s after its heartbeat, as a booting autopilot's does)."""
-    with FakeAutopilot(drift_until_s=(6.0, 0.6), silent_for_s=1.0) as fake:
+    """The estimate says 1.5 m/s north while the vehicle stands (PX4 SIH's EKF2 dead-reckons
+    so before it fuses GPS): mavquad waits, saying so, and arms only once the estimate has been
+    at rest for AT_REST_HOLD_S (its telemetry starts 1 s after its heartbeat, as a booting
+    autopilot's does)."""
+    with FakeAutopilot(drift_until_s=(6.0, 1.5), silent_for_s=1.0) as fake:
         code, _, err = finish(fly(fake.port, "--duration", "2", log_dir=tmp_path))
         # at rest from 6 s on; without the hold it would arm after the 1 s of setpoints first
         assert fake.armed_at is not None and fake.armed_at - fake.contact_s > 6.0 + AT_REST_HOLD_S
@@ -406,8 +407,8 @@ def test_no_take_off_while_the_estimate_moves_on_the_ground(tmp_path):
     assert len(before) > 100 and not np.any(before)
     assert code == 0, err
     assert (
-        "mavquad: waiting for the vehicle's estimate to rest on the ground (it says 0.60 m/s; "
-        "< 0.2 m/s to take off): 5 s of 120 s"
+        "mavquad: waiting for the vehicle's estimate to rest on the ground (it says 1.50 m/s; "
+        "< 1 m/s to take off): 5 s of 120 s"
     ) in err.splitlines()
 
 

@@ -17,10 +17,12 @@ import autopilots
 import numpy as np
 import pytest
 from autopilots import PX4
+from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavquad.core.frames import quaternion_from_euler
 from mavquad.mavlink.telemetry import AT_REST_SPEED_MPS, Telemetry
+from mavquad.offboard.flight import RESET_SETTLE_S
 
 flies_px4 = pytest.mark.skipif(PX4.folder() is None, reason=PX4.skip_reason())
 FLIGHT_TIMEOUT_S = 240.0  # readiness: ~25 s after the boot, 5-15 s again after a landing
@@ -111,9 +113,9 @@ def test_a_reset_counter_change_marks_the_sample_and_is_kept_with_its_step():
     assert not telemetry.sample.reset and len(telemetry.resets) == 1
 
 
-def test_the_estimate_is_at_rest_since_its_last_motion_or_reset():
-    """The take-off waits on at_rest_for_s: a sample moving at AT_REST_SPEED_MPS or the first
-    after a reset is not at rest, and the time at rest counts from the next one."""
+def test_the_estimate_is_at_rest_since_its_last_motion_and_settles_after_a_reset():
+    """The take-off waits on at_rest_for_s (a sample moving at AT_REST_SPEED_MPS is not at
+    rest; the time at rest counts from the next) and on since_reset_s (vehicle time)."""
     now = [10.0]
     telemetry = Telemetry(PX4.system_id, clock=lambda: now[0])
     telemetry.odometry = True
@@ -126,11 +128,15 @@ def test_the_estimate_is_at_rest_since_its_last_motion_or_reset():
         return telemetry.at_rest_for_s(t_s + 0.1)
 
     assert at(10.0) == pytest.approx(0.1)  # from the first sample on
-    assert at(10.5, (0.1, 0.1, 0.0)) == pytest.approx(0.6)  # 0.14 m/s is at rest
+    slower = 0.7 * AT_REST_SPEED_MPS
+    assert at(10.5, (slower, slower, 0.0)) == pytest.approx(0.6)  # 0.99 of it is at rest
     assert at(11.0, (0.0, AT_REST_SPEED_MPS, 0.0)) is None
     assert at(11.5) == pytest.approx(0.1)
-    assert at(12.0, reset_counter=4) is None
-    assert at(12.5, reset_counter=4) == pytest.approx(0.1)
+    assert telemetry.since_reset_s() is None
+    at(12.0, reset_counter=4)
+    assert telemetry.since_reset_s() == 0.0
+    at(13.5, reset_counter=4)
+    assert telemetry.since_reset_s() == pytest.approx(1.5)
 
 
 def test_integer_parameters_are_bit_cast_by_px4_not_by_ardupilot():
@@ -180,6 +186,24 @@ def test_without_the_prearm_bit_a_standby_heartbeat_is_ready_unless_the_bit_is_p
     assert not telemetry.ready_to_arm
 
 
+def reset_to_arming_s(tlog_path) -> float:
+    """PX4's seconds from its last ODOMETRY reset_counter change before arming to the arming."""
+    tlog = mavutil.mavlink_connection(str(tlog_path))
+    counter = reset_us = odometry_us = None
+    while (msg := tlog.recv_match(type=["ODOMETRY", "HEARTBEAT"])) is not None:
+        if msg.get_srcSystem() != PX4.system_id or msg.get_srcComponent() != 1:
+            continue
+        if msg.get_type() == "HEARTBEAT":
+            if msg.base_mode & _ARMED and odometry_us is not None:
+                assert reset_us is not None, "no reset on the ground"
+                return (odometry_us - reset_us) / 1e6
+            continue
+        if counter is not None and msg.reset_counter != counter:
+            reset_us = msg.time_usec
+        counter, odometry_us = msg.reset_counter, msg.time_usec
+    raise AssertionError("never armed")
+
+
 @pytest.fixture(scope="module")
 def sitl():
     sitl = autopilots.take("px4")
@@ -210,6 +234,8 @@ def test_demo_flight_lands_itself(sitl, tmp_path):
     assert flight["rmse_m"] < 0.22, out  # measured 0.074 m (take-off, step, helix; rates)
     log = np.genfromtxt(tmp_path / "flight.csv", delimiter=",", names=True)
     assert log["z"].min() < -1.5  # the helix climbs from the 1 m take-off
+    # armed only once EKF2 had settled after its reset on the ground (its GPS one, here always)
+    assert reset_to_arming_s(tmp_path / "flight.tlog") >= RESET_SETTLE_S
     client = autopilots.observe(sitl)
     try:
         assert not heartbeat(client).base_mode & _ARMED

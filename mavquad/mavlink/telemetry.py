@@ -41,9 +41,9 @@ LANDED_Z_TOLERANCE_M = 0.03  # within this of the ground (NED z) ...
 LANDED_SPEED_MPS = 0.05  # ... and slower than this vertically ...
 LANDED_HOLD_S = 0.5  # ... for this long counts as landed, when the vehicle does not say
 LANDED_STATE_FRESH_S = 1.0  # an EXTENDED_SYS_STATE older than this is not believed
-# a take-off on an estimate that moves while the vehicle stands (PX4 SIH's EKF2 said 0.6 m/s
-# once) fights motion that is not there: it tipped a PX4 over to 70 deg
-AT_REST_SPEED_MPS = 0.2  # a sample slower than this (and not after a reset) is at rest
+# a sample whose velocity is slower than this is at rest: standing, PX4 SIH's EKF2 wanders up
+# to 0.55 m/s once it fuses GPS, and dead-reckons up to 30 m/s before it does
+AT_REST_SPEED_MPS = 1.0
 RESTART_BACKSTEP_MS = 1000  # time_boot_ms going back by more than this: the vehicle restarted
 ROUND_TRIPS_KEPT = 5  # TIMESYNC round trips the delay estimate is the lowest of
 TIMESYNC_REQUESTS_KEPT = 8  # our latest TIMESYNC requests (ts1, ns) an answer may match
@@ -256,7 +256,7 @@ class Telemetry:
             if restarted or self.stale(now):
                 self._transits_s.clear()  # after a pause the vehicle's clock may have moved
         self.sample = Sample(state, stamp, now, seq, reset)
-        if reset or not np.linalg.norm(state[6:9]) < AT_REST_SPEED_MPS:
+        if not np.linalg.norm(state[6:9]) < AT_REST_SPEED_MPS:
             self._at_rest_since_s = None
         elif self._at_rest_since_s is None:
             self._at_rest_since_s = now
@@ -296,9 +296,16 @@ class Telemetry:
         return waiter
 
     def at_rest_for_s(self, now_s: float) -> float | None:
-        """How long every sample up to now_s has been at rest (slower than AT_REST_SPEED_MPS,
-        not the first after an estimator reset); None if the latest is not."""
+        """How long every sample up to now_s has been at rest (slower than AT_REST_SPEED_MPS);
+        None if the latest is not."""
         return None if self._at_rest_since_s is None else now_s - self._at_rest_since_s
+
+    def since_reset_s(self) -> float | None:
+        """The vehicle's seconds from its latest estimator reset to the latest sample; None if
+        none was seen."""
+        if not self.resets:
+            return None
+        return (self.sample.time_boot_ms - self.resets[-1].time_boot_ms) / 1e3
 
     def stale(self, now_s: float) -> bool:
         """No sample yet, or the latest is older than STALE_S."""

@@ -92,10 +92,13 @@ ARM_TIMEOUT_S = 3.5  # 8 tries (0.25 s, then every 0.5 s): on a link losing 20 %
 # one try in three goes unanswered, and all eight about once in 3000
 STREAM_ACK_TIMEOUT_S = 1.0  # SET_MESSAGE_INTERVAL is only a request: no ACK is not an error
 PARAM_TIMEOUT_S = 1.0  # for the parameters asked for; those untold take their defaults
-# at arming the estimate must have been at rest (AT_REST_SPEED_MPS, no estimator reset) so long:
-# PX4 SIH's EKF2 once reset by 66 m on the ground, slowed below that speed for a moment and
-# reset thrice more in the first 4 s of a take-off that tipped over
+# before arming the estimate must have been at rest (AT_REST_SPEED_MPS) this long, and its
+# latest reset this long ago: after its GPS reset (tens to hundreds of metres) PX4 SIH's EKF2
+# pulls its position in for seconds more (0.6 m still to go after 5 s, 0.2 m after 7 s); a CI
+# take-off 1-2 s after one tipped to the guard's 65 deg (with the pre-start setpoints since
+# made idle, `ControlLoop`)
 AT_REST_HOLD_S = 2.0
+RESET_SETTLE_S = 6.0
 READY_TIMEOUT_S = 120.0  # for position and pre-arm readiness (ArduPilot SITL: ~42 s, PX4 ~35 s)
 RATE_SHARE_MIN = 0.8  # samples/s (counted while setpoints stream before arming) below this
 # share of the loop rate are warned about
@@ -404,10 +407,11 @@ class Flight:
                 EXIT_USAGE,
             )
 
-    async def _wait_ready(self, prearm: bool, rest_s: float = 0.0) -> None:
+    async def _wait_ready(self, prearm: bool, settled: bool = False) -> None:
         """Wait for a position estimate (fresh samples), with prearm the autopilot's pre-arm
-        readiness if it reports one, and, disarmed, an estimate at rest (AT_REST_SPEED_MPS, no
-        estimator reset) for rest_s; say on stderr what is awaited now and then (Progress).
+        readiness if it reports one, and, disarmed, an estimate at rest (AT_REST_SPEED_MPS);
+        settled: at rest for AT_REST_HOLD_S and RESET_SETTLE_S after the estimator's latest
+        reset.  Say on stderr what is awaited now and then (Progress).
         PX4 judges readiness in its current mode: disarmed in AUTO.LAND or in OFFBOARD (where
         its last flight may have left it) it is never ready, or only while setpoints stream."""
         telemetry, ap = self.telemetry, self.autopilot
@@ -419,12 +423,19 @@ class Flight:
                 awaited = key = f"position estimate ({samples})"
             elif prearm and ap.prearm_check and not telemetry.ready_to_arm:
                 awaited = key = "pre-arm checks (SYS_STATUS)"
-            elif not telemetry.armed and not self._at_rest(now, rest_s):
-                held = f" for {rest_s:g} s, with no estimator reset," if rest_s else ""
-                key = "estimate to rest"
+            elif not telemetry.armed and not self._at_rest(now, AT_REST_HOLD_S if settled else 0):
+                key = "estimate at rest"
                 awaited = (
                     f"estimate to rest on the ground (it says {self._speed_mps():.2f} m/s; "
-                    f"< {AT_REST_SPEED_MPS:g} m/s{held} to take off)"
+                    f"< {AT_REST_SPEED_MPS:g} m/s"
+                    + (f" for {AT_REST_HOLD_S:g} s" if settled else "")
+                    + " to take off)"
+                )
+            elif not telemetry.armed and settled and self._settling():
+                key = "estimate settled"
+                awaited = (
+                    f"estimate to settle after its reset ({telemetry.since_reset_s():.1f} s ago; "
+                    f"take-off {RESET_SETTLE_S:g} s after one)"
                 )
             else:
                 return
@@ -440,6 +451,11 @@ class Flight:
         """The estimate has been at rest for rest_s up to now_s (0: the latest sample is)."""
         rest_for_s = self.telemetry.at_rest_for_s(now_s)
         return rest_for_s is not None and rest_for_s >= rest_s
+
+    def _settling(self) -> bool:
+        """The vehicle's estimator reset less than RESET_SETTLE_S ago."""
+        since_reset_s = self.telemetry.since_reset_s()
+        return since_reset_s is not None and since_reset_s < RESET_SETTLE_S
 
     def _speed_mps(self) -> float:
         """The speed of the latest sample's velocity estimate (a fresh sample exists)."""
@@ -546,7 +562,7 @@ class Flight:
             )
         if not self.autopilot.arm_first:
             await self._set_mode()
-        await self._before_take_off(self._wait_ready(prearm=True, rest_s=AT_REST_HOLD_S))
+        await self._before_take_off(self._wait_ready(prearm=True, settled=True))
         await self._arm()
         if self.autopilot.arm_first:
             try:
