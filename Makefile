@@ -28,19 +28,23 @@ experiments: $(BIN)/.installed-run
 
 # The autopilot SITL tests (pytest -m autopilot) run after the rest, on a quiet machine: they fly
 # in real time against SITLs that run in real time, and flown beside the rest on two cores they
-# were starved until the guard tripped. ArduPilot, PX4 and the PX4 profile (its own PX4 boot)
-# are independent: their three sessions run at once, each booting its SITL at collection.
-AUTOPILOT_MODULES := ardupilot px4 px4_profile
+# were starved until the guard tripped. They run in two lanes at once, ArduPilot's in one and
+# the two PX4 sessions (its flights, then the profile's checks on a PX4 boot of their own) one
+# after the other in the other. Run three at once, take-offs (a flight's busiest seconds) met,
+# and in CI a PX4 take-off beside two others kept 60 % of its first ticks on time and tipped.
+AUTOPILOT_LANES := ardupilot px4,px4_profile
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -q -m "not autopilot"; rest=$$?; \
-	pids=""; for module in $(AUTOPILOT_MODULES); do \
-	  $(BIN)/python -m pytest -q -m autopilot tests/test_$$module.py \
-	    > .pytest-$$module.log 2>&1 & pids="$$pids $$!"; \
+	rm -f .pytest-*.log; pids=""; for lane in $(AUTOPILOT_LANES); do \
+	  ( failed=0; for module in $$(echo $$lane | tr , ' '); do \
+	      $(BIN)/python -m pytest -q -m autopilot tests/test_$$module.py \
+	        > .pytest-$$module.log 2>&1 || failed=1; \
+	    done; exit $$failed ) & pids="$$pids $$!"; \
 	done; \
 	autopilot=0; for pid in $$pids; do wait $$pid || autopilot=1; done; \
-	for module in $(AUTOPILOT_MODULES); do \
+	for module in $$(echo $(AUTOPILOT_LANES) | tr , ' '); do \
 	  echo "--- the $$module SITL tests (pytest -m autopilot tests/test_$$module.py):"; \
 	  cat .pytest-$$module.log; \
 	done; \
