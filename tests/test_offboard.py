@@ -50,7 +50,7 @@ class FakeAutopilot(threading.Thread):
         pause_after_arm=None,
         nan_after_s=None,
         jump_after_s=None,
-        drift_until_s=None,
+        drift=None,
         silent_for_s=0.0,
     ):
         super().__init__(daemon=True)
@@ -66,8 +66,9 @@ class FakeAutopilot(threading.Thread):
         self.pause_after_arm = pause_after_arm  # (after s, for s): telemetry stops meanwhile
         self.nan_after_s = nan_after_s  # s after arming: the position it reports turns NaN
         self.jump_after_s = jump_after_s  # (s after arming, m): its reported x jumps by m
-        # (s after the first contact, m/s): until then, disarmed, its estimate moves north
-        self.drift_until_s = drift_until_s
+        # (steady until s, in pulses until s, m/s), from the first contact: disarmed, its
+        # estimate moves north, then for the first half of each second only
+        self.drift = drift
         self.silent_for_s = silent_for_s  # after the first contact: heartbeats, no telemetry
         self.contact_s: float | None = None
         self.armed = False
@@ -151,9 +152,11 @@ class FakeAutopilot(threading.Thread):
         if self.jump_after_s is not None and since_arming is not None:
             after_s, jump_m = self.jump_after_s
             x[0] += jump_m if since_arming > after_s else 0.0
-        if self.drift_until_s is not None and self.contact_s is not None and not self.armed:
-            until_s, speed_mps = self.drift_until_s
-            x[6] += speed_mps if time.monotonic() - self.contact_s < until_s else 0.0
+        if self.drift is not None and self.contact_s is not None and not self.armed:
+            steady_s, pulsed_s, speed_mps = self.drift
+            since_s = time.monotonic() - self.contact_s
+            moving = since_s < steady_s or (since_s < pulsed_s and since_s % 1.0 < 0.5)
+            x[6] += speed_mps if moving else 0.0
         self.send(self.mav.attitude_encode(ms, *x[3:6], *x[9:12]))
         self.send(self.mav.local_position_ned_encode(ms, *x[0:3], *x[6:9]))
         if self.tick % 20 == 0:
@@ -391,13 +394,14 @@ def test_an_estimate_that_jumps_moves_the_plan_not_the_vehicle(tmp_path):
 
 def test_no_take_off_while_the_estimate_moves_on_the_ground(tmp_path):
     """The estimate says 1.5 m/s north while the vehicle stands (PX4 SIH's EKF2 dead-reckons
-    so before it fuses GPS): mavquad waits, saying so, and arms only once the estimate has been
-    at rest for AT_REST_HOLD_S (its telemetry starts 1 s after its heartbeat, as a booting
-    autopilot's does)."""
-    with FakeAutopilot(drift_until_s=(6.0, 1.5), silent_for_s=1.0) as fake:
+    so before it fuses GPS), then does so in pulses: mavquad waits, saying so, and arms only
+    once the estimate has been at rest for AT_REST_HOLD_S (its telemetry starts 1 s after its
+    heartbeat, as a booting autopilot's does)."""
+    with FakeAutopilot(drift=(6.0, 9.0, 1.5), silent_for_s=1.0) as fake:
         code, _, err = finish(fly(fake.port, "--duration", "2", log_dir=tmp_path))
-        # at rest from 6 s on; without the hold it would arm after the 1 s of setpoints first
-        assert fake.armed_at is not None and fake.armed_at - fake.contact_s > 6.0 + AT_REST_HOLD_S
+        # at rest for good from the last pulse's end, 8.5 s (the hold cannot end sooner);
+        # without the hold it arms in a pause, at about 7.6 s
+        assert fake.armed_at is not None and fake.armed_at - fake.contact_s > 8.5 + AT_REST_HOLD_S
         # and until it arms, whatever the estimate says, no torque and no thrust is asked for
         before = [
             m.controls[:4]

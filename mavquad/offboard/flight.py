@@ -97,7 +97,7 @@ PARAM_TIMEOUT_S = 1.0  # for the parameters asked for; those untold take their d
 # pulls its position in for seconds more (0.6 m still to go after 5 s, 0.2 m after 7 s); a CI
 # take-off 1-2 s after one tipped to the guard's 65 deg (with the pre-start setpoints since
 # made idle, `ControlLoop`)
-AT_REST_HOLD_S = 2.0
+AT_REST_HOLD_S = 1.0
 RESET_SETTLE_S = 6.0
 READY_TIMEOUT_S = 120.0  # for position and pre-arm readiness (ArduPilot SITL: ~42 s, PX4 ~35 s)
 RATE_SHARE_MIN = 0.8  # samples/s (counted while setpoints stream before arming) below this
