@@ -30,8 +30,8 @@ experiments: $(BIN)/.installed-run
 # in real time against SITLs that run in real time, and flown beside the rest on two cores they
 # were starved until the guard tripped. They run in two lanes at once, ArduPilot's in one and
 # the two PX4 sessions (its flights, then the profile's checks on a PX4 boot of their own) one
-# after the other in the other. Run three at once, take-offs (a flight's busiest seconds) met,
-# and in CI a PX4 take-off beside two others kept 60 % of its first ticks on time and tipped.
+# after the other in the other: at most one PX4 boot, one ArduPilot and two flights on the two
+# cores (three sessions at once put two PX4 boots and three flights there).
 AUTOPILOT_LANES := ardupilot px4,px4_profile
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
