@@ -315,8 +315,10 @@ def test_stale_telemetry_sends_the_safe_command_then_recovers(tmp_path):
 
 
 def test_sigterm_lands_disarms_and_keeps_the_logs(tmp_path):
+    """... and a plan long enough to hold the event loop while it is built (a 300 s hover:
+    ~1.2 s) still starts on fresh telemetry, not blind."""
     with FakeAutopilot() as fake:
-        proc = fly(fake.port, "--duration", "30", log_dir=tmp_path)
+        proc = fly(fake.port, "--duration", "300", log_dir=tmp_path)
         wait_for(lambda: fake.plant.x[2] < -0.9, 20, "the take-off")
         proc.send_signal(signal.SIGTERM)
         code, out, err = finish(proc)
@@ -325,10 +327,11 @@ def test_sigterm_lands_disarms_and_keeps_the_logs(tmp_path):
     assert "landing" in err
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["outcome"] == "interrupted"
+    assert summary["stale_episodes"] == 0 and summary["safe_ticks"] == 0
     phases = summary["phases"]  # cut at the signal: nothing measured past it
     assert max(end for _, end in phases.values()) == pytest.approx(summary["ended_at_s"])
     log = read_csv(tmp_path / "flight.csv")
-    assert log["t"][-1] < 15  # it did not fly the 30 s hover
+    assert log["t"][-1] < 15  # it did not fly the 300 s hover
     assert 0 <= log["z_ref"][-1] <= LANDING_BELOW_M  # landing, its reference at the ground
     assert log["z"][-1] == pytest.approx(0.0, abs=0.01)
     assert (tmp_path / "metrics.json").exists() and "logs:" in out

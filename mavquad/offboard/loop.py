@@ -273,10 +273,16 @@ class ControlLoop:
             # tick waits for its own, or a missed sample would hold every later tick a period
             if telemetry.sample.arrival_s < opens_s:
                 await telemetry.wait_sample(max(0.0, due + late_s - time.monotonic()))
-            if self._stopped:
-                return
             now = time.monotonic()
             behind = int((now - self._t0) / period - WAIT_LATE) - k
+            if behind > 0 and telemetry.stale(now):
+                # what held the event loop up (building a plan under load) held up the samples
+                # that came meanwhile: take the first in, or this tick would fly blind
+                await telemetry.wait_sample(late_s)
+                now = time.monotonic()
+                behind = int((now - self._t0) / period - WAIT_LATE) - k
+            if self._stopped:
+                return
             if behind > 0:  # ticks never run (the vehicle held the last setpoint)
                 if self.flying:  # those of the flight
                     skipped = k + behind - max(k, self._first_tick)
@@ -378,10 +384,12 @@ class ControlLoop:
             self.stop()
 
     def _idle(self, time_us: int) -> None:
-        """On the ground before `start`: send the idle command."""
+        """On the ground before `start`: send the idle command.  To the estimator's model it
+        is a hover: the ground carries the weight (predicted as no thrust, a sample taken
+        before `start` would seem to have fallen since)."""
         self.output.send_idle(float(self.telemetry.sample.state[5]), time_us)
         self.sent += 1
-        self.estimator.sent(self._k, np.zeros(4))
+        self.estimator.sent(self._k, self.hover)
 
     def _blind(self, time_us: int) -> None:
         """Stale telemetry: send the safe command (before `start` the idle one); warn once per
