@@ -179,7 +179,12 @@ class ControlLoop:
         started before would skip its first ticks)."""
         if self.lockstep:
             return self._k + 1
-        return max(self._k + 1, int((time.monotonic() - self._t0) / self.period_s - WAIT_LATE))
+        return max(self._k + 1, self._closing_tick(time.monotonic()))
+
+    def _closing_tick(self, now_s: float) -> int:
+        """Real time: the latest tick whose window (up to WAIT_LATE past its due time) has
+        closed by now_s; those before it can no longer run."""
+        return int((now_s - self._t0) / self.period_s - WAIT_LATE)
 
     def stop(self) -> None:
         self._stopped = True
@@ -274,13 +279,13 @@ class ControlLoop:
             if telemetry.sample.arrival_s < opens_s:
                 await telemetry.wait_sample(max(0.0, due + late_s - time.monotonic()))
             now = time.monotonic()
-            behind = int((now - self._t0) / period - WAIT_LATE) - k
+            behind = self._closing_tick(now) - k
             if behind > 0 and telemetry.stale(now):
                 # what held the event loop up (building a plan under load) held up the samples
                 # that came meanwhile: take the first in, or this tick would fly blind
                 await telemetry.wait_sample(late_s)
                 now = time.monotonic()
-                behind = int((now - self._t0) / period - WAIT_LATE) - k
+                behind = self._closing_tick(now) - k
             if self._stopped:
                 return
             if behind > 0:  # ticks never run (the vehicle held the last setpoint)
