@@ -305,6 +305,8 @@ def test_command_acks_reach_their_waiter():
         waiter = telemetry.expect_ack(arm)
         telemetry.handle(from_autopilot(MAV.command_ack_encode(arm, 0, 0, 0, 255, 190)))
         assert not waiter.done()  # the ground station's
+        telemetry.handle(from_autopilot(MAV.command_ack_encode(arm, 1, 0, 0, 42, 191)))
+        assert not waiter.done()  # another system's onboard computer: its component is ours
         telemetry.handle(from_autopilot(MAV.command_ack_encode(arm, 4, 0, 0, 1, 191)))
         return (await asyncio.wait_for(waiter, 1)).result
 

@@ -172,7 +172,9 @@ class Telemetry:
                 self._round_trips.append(self.clock() - msg.ts1 / 1e9)
         elif kind == "COMMAND_ACK":
             waiter = self._acks.get(msg.command)
-            ours = msg.target_component in (0, self.own_component)  # 0: before MAVLink 2
+            # we send as the vehicle's own system (a companion computer); 0: before MAVLink 2
+            system, component = msg.target_system, msg.target_component
+            ours = system in (0, self.system_id) and component in (0, self.own_component)
             if ours and waiter is not None and not waiter.done():
                 waiter.set_result(msg)
 
