@@ -18,7 +18,11 @@ from mavquad.loopback import flood_command, free_udp_port, spawn, stop
 
 FLOOD_RATE, FLOOD_S = 10_000, 30.0
 FLOODED_HELIX_S = FLOOD_S + 2.0  # take-off (~2 s) and the helix, all under the flood
-RMSE_FLOOR_M = 0.002  # 1.5x of clean is < 1 mm: a loaded host's stall may add this much
+# 1.5x of clean is < 1 mm; flooded, it measured 0.35-0.41 mm on a quiet machine and up to 2.07 mm
+# in a fresh-clone CI run here, where the flood, the SITL and the controller (three busy
+# processes) share two cores and the setpoints arrive ~10 ms late. A flood that got through would
+# move the vehicle by centimetres at least.
+RMSE_FLOOR_M = 0.005
 
 
 def _fly_helix(tmp_path, name: str, helix_s: float, flood: bool) -> tuple[dict, dict, dict]:
