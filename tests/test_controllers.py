@@ -1,4 +1,4 @@
-"""LQR and MPC: MPC equals LQR where no constraint binds, constraints hold, the LQR fallback."""
+"""LQR and MPC: MPC equals LQR where no constraint binds, constraints hold, the fallbacks."""
 
 import math
 
@@ -220,6 +220,53 @@ def test_failed_solve_falls_back_to_saturated_lqr():
     assert out.info["status"] == "maximum iterations reached"
     lqr = LQRController(VEHICLE, MODEL).command(_state(offset), *_hover_window(2))
     np.testing.assert_allclose(out.wrench, lqr.wrench)
+
+
+def _max_tilt_deg(controller, x, window, fail_after_first=False, ticks=19):
+    """The largest tilt over `ticks` ticks of the linear model under the controller's commands
+    (every solve after the first made to fail, if asked), from x toward the window's hover."""
+    x_ref, u_ref = model_reference(MODEL, VEHICLE.motor_time_constant_s, *window)
+    tilts = []
+    for k in range(ticks):
+        if fail_after_first and k == 1:
+            controller._solver.update_settings(max_iter=1)  # no public way to make OSQP fail
+        out = controller.command(x, *window)
+        x = x_ref[0] + MODEL.a @ (x - x_ref[0]) + MODEL.b @ (out.wrench - u_ref[0])
+        tilts.append(math.degrees(math.hypot(x[3], x[4])))
+    return max(tilts)
+
+
+def test_failed_solves_fly_the_last_plan_within_the_tilt_limit():
+    """From 2 m off, the first solve plans on the 45° limit; with every solve after it failing,
+    the plan's later stages (under the LQR's feedback) fly the model within the limit as the
+    solved MPC does (43.5° and 44.2° measured), where the LQR alone leans to 72°."""
+    x, window = _state(_position_offset(2.0)), _hover_window(21)
+    solved = _max_tilt_deg(_mpc(), x, window)
+    mpc = _mpc()
+    shifted = _max_tilt_deg(mpc, x, window, fail_after_first=True)
+    assert mpc.fallback_count == 18
+    lqr = _max_tilt_deg(LQRController(VEHICLE, MODEL), x, window)
+    print(f"max tilt: solved {solved:.1f}°, shifted plan {shifted:.1f}°, LQR {lqr:.1f}°")
+    assert lqr > 60.0 and solved <= 45.0
+    assert shifted <= 45.0
+
+
+def test_a_failed_solve_on_the_plan_flies_the_plans_next_input():
+    """Where the last solve's plan said the vehicle would be, the fallback adds no feedback: it
+    flies the plan's input for this tick (stage 1), not its first again or its next (0.3 m off,
+    they differ by 0.2 N)."""
+    x, window = _state(_position_offset(0.3)), _hover_window(21)
+    x_ref, u_ref = model_reference(MODEL, VEHICLE.motor_time_constant_s, *window)
+    mpc = _mpc()
+    first = mpc.command(x, *window)
+    x_planned = (
+        x_ref[0] + MODEL.a @ (x - x_ref[0]) + MODEL.b @ (first.info["planned_wrench"] - u_ref[0])
+    )
+    mpc._solver.update_settings(max_iter=1)
+    out = mpc.command(x_planned, *window)
+    assert out.fallback
+    _, corrections = mpc._plan
+    np.testing.assert_allclose(out.info["planned_wrench"], u_ref[0] + corrections[1], atol=1e-3)
 
 
 def test_horizon_must_be_positive():

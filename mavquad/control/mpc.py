@@ -12,7 +12,10 @@ bounds:
 With P from the Riccati equation the MPC equals the LQR wherever no constraint is active.
 A solve that fails, hits its iteration or time limit, or plans a first command outside the rotor
 limits by more than ROTOR_TOLERANCE_N (after one refinement: a tighter tolerance and a polish, in
-the time left) falls back to the saturated LQR for that tick.
+the time left) falls back for that tick: to the last solved plan, shifted to this tick, with the
+LQR's feedback on the departure from it; to the saturated LQR alone once no stage of the plan is
+left. The shifted plan keeps to the tilt limit where the LQR would not: on PX4's step at the tilt
+limit, timed-out solves under load handed over to the LQR, which tilted to 53° and lost the track.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from mavquad.control.common import (
     state_error,
 )
 from mavquad.control.lqr import LQRController
-from mavquad.core.dynamics import NX
+from mavquad.core.dynamics import NU, NX
 from mavquad.core.linear import DiscreteModel
 from mavquad.core.mixer import Mixer
 from mavquad.core.vehicle import Vehicle
@@ -109,13 +112,15 @@ class MPCController:
         self.q = weights.q_matrix(model.nx)
         self.r = weights.r_matrix()
         self.fallback_count = self.timeout_count = 0
+        self._plan: tuple[np.ndarray, np.ndarray] | None = None  # the last solved (e, δu)
+        self._plan_age = 0  # commands since it was solved
         self.eps, self.max_iter = eps, max_iter
         self.solve_time_limit_s = solve_time_limit_s
         self._floor_z_ned = -floor_altitude_m
         self._build(tilt_max_rad, eps, max_iter, solve_time_limit_s)
 
     def _build(self, tilt_max_rad: float, eps: float, max_iter: int, time_limit_s: float) -> None:
-        n, nx, nu = self.horizon, self.model.nx, 4
+        n, nx, nu = self.horizon, self.model.nx, NU
         a, b = self.model.a, self.model.b
         sides = len(_TILT_NORMALS)
         self._nxv = (n + 1) * nx
@@ -282,6 +287,16 @@ class MPCController:
     def _misses_rotor_limits(self, u_ref0: np.ndarray, result) -> bool:
         return self.rotor_excess_n(u_ref0 + result.x[self.first_input]) > ROTOR_TOLERANCE_N
 
+    def _fallback(self, x, x_ref0, u_ref0) -> np.ndarray:
+        """The last solved plan's stage for this tick (errors from the reference, so it moves
+        with it) under the LQR's feedback on the departure from it; the LQR alone without one."""
+        self._plan_age += 1
+        if self._plan is None or self._plan_age >= self.horizon:
+            return self.lqr.law(x, x_ref0, u_ref0)
+        errors, corrections = self._plan  # errors[k]: stage k + 1, corrections[k]: stage k
+        stage = self._plan_age
+        return self.lqr.law(x, x_ref0 + errors[stage - 1], u_ref0 + corrections[stage])
+
     def command(self, x, ref_state, ref_wrench, ref_wrench_rate) -> ControlOutput:
         """Solve for this tick; the ref arrays hold horizon + 1 samples from now.
 
@@ -306,8 +321,10 @@ class MPCController:
             predicted = plan[0]
             info["planned_states"] = plan
             info["active_constraints"] = self.active_constraints(result.x)
+            corrections = result.x[self._nxv : self._nxv + n * NU].reshape(n, NU)
+            self._plan, self._plan_age = (errors.copy(), corrections.copy()), 0
         else:
-            u = self.lqr.law(x, x_ref[0], u_ref[0])
+            u = self._fallback(x, x_ref[0], u_ref[0])
             predicted = self.lqr.predict(x, x_ref, u_ref, u)
             self.fallback_count += 1
             self.timeout_count += status == TIMED_OUT
