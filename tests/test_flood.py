@@ -12,16 +12,18 @@ from __future__ import annotations
 import json
 import subprocess
 
+import numpy as np
 from test_integration import FLY_TIMEOUT_S, fly_command, start_sitl
 
+from mavquad.analysis.flightlog import read_csv
 from mavquad.loopback import flood_command, free_udp_port, spawn, stop
 
 FLOOD_RATE, FLOOD_S = 10_000, 30.0
 FLOODED_HELIX_S = FLOOD_S + 2.0  # take-off (~2 s) and the helix, all under the flood
-# 1.5x of clean is < 1 mm; flooded, it measured 0.35-0.41 mm on a quiet machine and up to 2.07 mm
-# in a fresh-clone CI run here, where the flood, the SITL and the controller (three busy
-# processes) share two cores and the setpoints arrive ~10 ms late. A flood that got through would
-# move the vehicle by centimetres at least.
+# 1.5x of clean is < 1 mm. Flooded it measured 0.35-0.43 mm, or 1.9-2.1 mm when the SITL, at 97 %
+# of a core parsing the junk, reads the controller's setpoints ~10 ms late from behind it in the
+# socket's queue (both arrive on its offboard port). A flood that got through would move the
+# vehicle by centimetres at least.
 RMSE_FLOOR_M = 0.005
 
 
@@ -75,8 +77,13 @@ def test_helix_under_a_flood_of_junk(tmp_path):
         f"{report['sent']} at {report['rate_achieved']}/s; SITL rejected {sitl['rejected']}"
     )
     assert report["sent"] >= 0.95 * FLOOD_RATE * FLOOD_S and report["send_errors"] == 0
-    # no stall: the vehicle's telemetry never paused long enough to count as stale
-    assert flooded["stale_episodes"] == 0 and flooded["safe_ticks"] == 0
+    # no stall: while the flood ran, the vehicle's telemetry never paused long enough to count
+    # as stale (after it, a 2-core VM here once held the SITL 0.3 s: not the flood's doing)
+    log = read_csv(tmp_path / "flood" / "flight.csv")
+    flood_start_s = report["started_monotonic_s"] - flooded["started_s"]  # in flight time
+    flooding = (log["t"] >= flood_start_s) & (log["t"] <= flood_start_s + report["seconds"])
+    assert flooding.sum() > 0.5 * FLOOD_S * flooded["rate_hz"]  # it flooded most of the flight
+    assert not np.any(log["safe"][flooding])
     # none of it applied: refused by kind, and the flight went on as flown
     rejected = sitl["rejected"]
     assert sum(rejected["setpoint"].values()) > 1000 and sum(rejected["command"].values()) > 1000

@@ -480,7 +480,8 @@ def test_a_command_is_resent_every_half_second_until_answered():
 
     async def main():
         vehicle = await MavLink.open("udpin:127.0.0.1:0", 1, 1)
-        controller = await MavLink.open(f"udpout:127.0.0.1:{vehicle.local_address[1]}", 255, 191)
+        # as `mavquad fly`: the vehicle's own system id, the onboard computer's component
+        controller = await MavLink.open(f"udpout:127.0.0.1:{vehicle.local_address[1]}", 1, 191)
         telemetry = Telemetry(1)
         controller.on_message(telemetry.handle)
         heard: list[tuple[int, float]] = []  # (confirmation, when)
@@ -491,7 +492,7 @@ def test_a_command_is_resent_every_half_second_until_answered():
                 if msg is not None and msg.get_type() == "COMMAND_LONG":
                     heard.append((msg.confirmation, time.monotonic()))
                     if len(heard) == 6:
-                        vehicle.send(vehicle.mav.command_ack_encode(arm, 0, 0, 0, 255, 191))
+                        vehicle.send(vehicle.mav.command_ack_encode(arm, 0, 0, 0, 1, 191))
 
         answering = asyncio.create_task(answer_the_sixth())
         result = await command_long(controller, telemetry, arm, (1,), ARM_TIMEOUT_S)

@@ -181,6 +181,7 @@ def flood(target: tuple[str, int], rate: int, seconds: float, limit: int, seed: 
         "target": f"{target[0]}:{target[1]}",
         "seed": seed,
         "seconds": round(elapsed, 3),
+        "started_monotonic_s": start,  # time.monotonic(): the same clock in every process here
         "sent": sent,
         "rate_requested": rate,
         "rate_achieved": round(sent / elapsed, 1) if elapsed > 0 else 0.0,  # datagrams per s
