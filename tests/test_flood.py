@@ -21,9 +21,10 @@ from mavquad.loopback import flood_command, free_udp_port, spawn, stop
 FLOOD_RATE, FLOOD_S = 10_000, 30.0
 FLOODED_HELIX_S = FLOOD_S + 2.0  # take-off (~2 s) and the helix, all under the flood
 # 1.5x of clean is < 1 mm. Flooded it measured 0.35-0.43 mm, or 1.9-2.1 mm when the SITL, at 97 %
-# of a core parsing the junk, reads the controller's setpoints ~10 ms late from behind it in the
-# socket's queue (both arrive on its offboard port). A flood that got through would move the
-# vehicle by centimetres at least.
+# of a core parsing the junk, falls behind and its full socket buffer drops 15-28 % of the
+# setpoints with the junk (both come to its offboard port; counted in its 10 s status lines):
+# each lost one is held a tick longer. A flood that got through would move the vehicle by
+# centimetres at least.
 RMSE_FLOOR_M = 0.005
 
 
