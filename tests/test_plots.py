@@ -4,10 +4,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
+from mavquad.analysis.flightlog import Phase
 from mavquad.analysis.plots import (
     ERROR_ROWS,
     POSITION_ROWS,
-    Phase,
     path3d_figure,
     plot_flight,
     plot_openloop,

@@ -11,6 +11,7 @@ fallback, saturated (0/1); daemons add tick_late_ms.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -21,6 +22,14 @@ LOG_COLUMNS = (
     + ("thrust_n", "tau_x", "tau_y", "tau_z", "force_x_hat", "force_y_hat", "force_z_hat")
     + ("solve_ms", "fallback", "saturated")
 )
+
+
+class Phase(NamedTuple):
+    """A named span of a flight (take-off, the pattern, landing ...; s, on the log's clock)."""
+
+    name: str
+    start_s: float
+    end_s: float
 
 
 def write_csv(path: str | Path, log: dict[str, np.ndarray]) -> Path:

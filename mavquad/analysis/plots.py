@@ -16,7 +16,6 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import NamedTuple
 
 import matplotlib
 
@@ -25,6 +24,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from mavquad.analysis.flightlog import Phase
 from mavquad.core.vehicle import GRAVITY_MPS2
 from mavquad.planning.flatness import attitude_and_thrust
 
@@ -44,14 +44,6 @@ PHASE_COLORS = ("0.93", "0.85")  # alternating shades of successive phases
 # a position reference whose flat attitude tilts beyond this jumps (a step): it has none to draw
 FLAT_TILT_MAX_DEG = 80.0
 FLAG_SPANS = {"safe": "safe command (telemetry lost)", "guard": "guard trip"}  # column: label
-
-
-class Phase(NamedTuple):
-    """A named span of a flight (s, on the log's clock)."""
-
-    name: str
-    start_s: float
-    end_s: float
 
 
 # (column, reference column, y label, scale applied to both columns)

@@ -11,9 +11,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from mavquad.analysis.flightlog import read_csv
+from mavquad.analysis.flightlog import Phase, read_csv
 from mavquad.analysis.metrics import flight_metrics
-from mavquad.analysis.plots import Phase, plot_flight
 from mavquad.analysis.tlog import read_tlog
 
 
@@ -164,6 +163,8 @@ def phases(summary: dict, end_s: float) -> list[Phase]:
 
 def plot(log_dir: Path) -> list[Path]:
     """Paper-style figures of the flights in log_dir, written beside them."""
+    from mavquad.analysis.plots import plot_flight  # matplotlib: 0.5 s, only when plotting
+
     logs = read_flights(log_dir)
     summary = read_summary(log_dir)
     end_s = max((float(log["t"][-1]) for log in logs.values() if len(log["t"])), default=0.0)
