@@ -13,6 +13,7 @@ import json
 import subprocess
 
 import numpy as np
+import pytest
 from test_integration import FLY_TIMEOUT_S, fly_command, start_sitl
 
 from mavquad.analysis.flightlog import read_csv
@@ -69,6 +70,7 @@ def _fly_helix(tmp_path, name: str, helix_s: float, flood: bool) -> tuple[dict, 
     return summary, json.loads(stats_file.read_text()), report
 
 
+@pytest.mark.alone  # the flood and the SITL parsing it take both cores
 def test_helix_under_a_flood_of_junk(tmp_path):
     clean, _, _ = _fly_helix(tmp_path, "clean", 8.0, flood=False)
     flooded, sitl, report = _fly_helix(tmp_path, "flood", FLOODED_HELIX_S, flood=True)

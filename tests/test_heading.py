@@ -4,6 +4,7 @@ MAVLink against `mavquad-sitl` in lockstep."""
 
 import json
 import math
+import os
 import random
 import subprocess
 
@@ -19,7 +20,10 @@ from mavquad.core.vehicle import load_vehicle
 from mavquad.loopback import free_udp_port, stop
 
 VEHICLE = load_vehicle("default")
-RANDOM_HEADING_DEG = round(random.uniform(-180.0, 180.0), 1)  # a new one each run, in the ids
+# a new one each run, in the ids; the same in each of a run's pytest-xdist workers (they must
+# collect the same tests), which share the run's id
+_RUN_ID = os.environ.get("PYTEST_XDIST_TESTRUNUID")
+RANDOM_HEADING_DEG = round(random.Random(_RUN_ID).uniform(-180.0, 180.0), 1)
 HEADINGS_DEG = (*HEADINGS_DEG, RANDOM_HEADING_DEG)
 
 
