@@ -461,6 +461,7 @@ def test_a_restarted_sitl_starts_from_zero_and_goes_quiet_meanwhile(tmp_path):
 # --- under a flood -------------------------------------------------------------------------------
 
 
+@pytest.mark.alone  # the flood and the SITL parsing it take both cores
 def test_a_flood_of_junk_leaves_telemetry_and_commands_working(tmp_path):
     stats_path = tmp_path / "stats.json"
     sitl, client = start(tmp_path, "--stats-file", str(stats_path), "--log-level", "warning")
