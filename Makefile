@@ -26,10 +26,9 @@ demo: $(BIN)/.installed-run
 experiments: $(BIN)/.installed-run
 	$(BIN)/mavquad experiment all --out $(OUT)
 
-# The tests that run in process or in lockstep run two at a time (pytest-xdist; each module on one
-# worker, so its module fixtures are built once). Those marked `serial` run after them, one at a
-# time: they fly in real time, and two at once on two cores missed deadlines until the guard
-# tripped (a 194 ms stall in a step at the tilt limit, in one of four fresh-clone runs).
+# The rest of the tests run two at a time (pytest-xdist: 7.4 min instead of 14.9 here), but for
+# those marked `alone`, which load both cores themselves and run after, one by one. Each module
+# runs on one worker (loadfile), so its module fixtures (test_heading's flights) are built once.
 # The autopilot SITL tests (pytest -m autopilot) run after the rest, on a quiet machine: they fly
 # in real time against SITLs that run in real time, and flown beside the rest on two cores they
 # were starved until the guard tripped. They run in two lanes at once, ArduPilot's in one and
@@ -40,8 +39,8 @@ AUTOPILOT_LANES := ardupilot px4,px4_profile
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not autopilot and not serial"; rest=$$?; \
-	$(BIN)/python -m pytest -q -m "serial and not autopilot" || rest=1; \
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not autopilot and not alone"; rest=$$?; \
+	$(BIN)/python -m pytest -q -m "alone and not autopilot" || rest=1; \
 	rm -f .pytest-*.log; pids=""; for lane in $(AUTOPILOT_LANES); do \
 	  ( failed=0; for module in $$(echo $$lane | tr , ' '); do \
 	      $(BIN)/python -m pytest -q -m autopilot tests/test_$$module.py \

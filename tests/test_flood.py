@@ -19,8 +19,6 @@ from test_integration import FLY_TIMEOUT_S, fly_command, start_sitl
 from mavquad.analysis.flightlog import read_csv
 from mavquad.loopback import flood_command, free_udp_port, spawn, stop
 
-pytestmark = pytest.mark.serial  # real time: beside another test it misses deadlines
-
 FLOOD_RATE, FLOOD_S = 10_000, 30.0
 FLOODED_HELIX_S = FLOOD_S + 2.0  # take-off (~2 s) and the helix, all under the flood
 # 1.5x of clean is < 1 mm. Flooded it measured 0.35-0.43 mm, or 1.9-2.1 mm when the SITL, at 97 %
@@ -72,6 +70,7 @@ def _fly_helix(tmp_path, name: str, helix_s: float, flood: bool) -> tuple[dict, 
     return summary, json.loads(stats_file.read_text()), report
 
 
+@pytest.mark.alone  # the flood and the SITL parsing it take both cores
 def test_helix_under_a_flood_of_junk(tmp_path):
     clean, _, _ = _fly_helix(tmp_path, "clean", 8.0, flood=False)
     flooded, sitl, report = _fly_helix(tmp_path, "flood", FLOODED_HELIX_S, flood=True)

@@ -21,8 +21,6 @@ from mavquad.analysis.flightlog import read_csv
 from mavquad.loopback import free_udp_port, spawn, start_relay, stop
 from mavquad.mavlink.telemetry import Telemetry
 
-pytestmark = pytest.mark.serial  # real time: beside another test it misses deadlines
-
 
 def _key_file(tmp_path):
     path = tmp_path / "key"

@@ -19,8 +19,6 @@ from pymavlink import mavutil
 from mavquad import loopback
 from mavquad.loopback import free_udp_port, sitl_command, sitl_links, spawn, stop
 
-pytestmark = pytest.mark.serial  # real time: beside another test it misses deadlines
-
 FLY_TIMEOUT_S = 300  # a real-time flight on a loaded host; a hang fails here, not in CI's limit
 
 

@@ -26,8 +26,6 @@ from mavquad.mavlink.signing import signing_now
 from mavquad.mavlink.telemetry import Telemetry
 from mavquad.offboard.flight import ARM_TIMEOUT_S
 
-pytestmark = pytest.mark.serial  # real time: beside another test it misses deadlines
-
 KEY = bytes.fromhex("8f3c1ad95be2470c66a1d0e4b9f27c3185d40e6fa2b7c91e03d5f8a6b4c27e19")
 HEARTBEAT = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
 MARK = 0x12345678  # custom_mode of "the good frame": no 0xFD/0xFE byte in its packed form

@@ -12,8 +12,6 @@ from sitl_harness import Sitl
 
 from mavquad.loopback import free_udp_port, sitl_links
 
-pytestmark = pytest.mark.serial  # real time: beside another test it misses deadlines
-
 mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio", reason="the mavsdk package is not installed")
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
 from mavsdk.asyncio.plugins.offboard import Attitude, OffboardAsync  # noqa: E402

@@ -9,8 +9,6 @@ from test_integration import run_fly, start_sitl
 
 from mavquad.loopback import free_udp_port, stop
 
-pytestmark = pytest.mark.serial  # real time: beside another test it misses deadlines
-
 EXIT_USAGE = 2
 
 

@@ -32,8 +32,6 @@ from mavquad.offboard.loop import FLIGHT_COLUMNS
 from mavquad.planning.trajectories import LANDING_BELOW_M
 from mavquad.sim.physics import Plant
 
-pytestmark = pytest.mark.serial  # real time: beside another test it misses deadlines
-
 ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
 EXTERNAL = 1  # PROTOCOL.md: generic custom_mode in which actuator setpoints are applied
 HOLD = 2  # the one in which it holds by itself (here: hover thrust, level)

@@ -19,8 +19,6 @@ from sitl_harness import HOVER_THRUST, Client, start
 from mavquad.core.frames import quaternion_from_euler
 from mavquad.loopback import ROOT, stop
 
-pytestmark = pytest.mark.serial  # real time: beside another test it misses deadlines
-
 ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 PREARM = mavlink2.MAV_SYS_STATUS_PREARM_CHECK
 ARM, SET_MODE = mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, mavlink2.MAV_CMD_DO_SET_MODE

@@ -12,8 +12,6 @@ import pytest
 from mavquad.loopback import free_udp_port
 from sitl.relay import Impairment, Relay
 
-pytestmark = pytest.mark.serial  # real time: beside another test it misses deadlines
-
 
 def _sockets():
     controller = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

@@ -9,14 +9,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 from sitl_harness import HOVER_THRUST, Client, Sender, start, wait_stats
 
 from mavquad.loopback import free_udp_port
 from mavquad.mavlink.signing import signing_now
-
-pytestmark = pytest.mark.serial  # real time: beside another test it misses deadlines
 
 KEY = bytes.fromhex("3a7f0c9e51d24b86a0e7f3c2195d8b64e2a90f1c7b3d5e8a46c1f09b2d7e3a58")
 WRONG = bytes.fromhex("c41e8a2f7b9d03e65a1c8f4b2e7d90a36f5b1c8e2d4a7f90b3c6e1d5a8f27b4c")

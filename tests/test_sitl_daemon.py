@@ -15,8 +15,6 @@ from mavquad.core.vehicle import load_vehicle
 from mavquad.loopback import ROOT, free_udp_port, sitl_command, sitl_links
 from sitl.autopilot import gains_for_vehicle
 
-pytestmark = pytest.mark.serial  # real time: beside another test it misses deadlines
-
 ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 PX4_POSCTL, PX4_OFFBOARD = 3 << 16, 6 << 16
 PX4_LOITER, PX4_LAND = 4 << 16 | 3 << 24, 4 << 16 | 6 << 24

@@ -29,8 +29,6 @@ from mavquad.sim.physics import Plant
 from sitl.config import SitlConfig
 from sitl.server import SitlServer
 
-pytestmark = pytest.mark.serial  # real time: beside another test it misses deadlines
-
 ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 ARM, SET_MODE = mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, mavlink2.MAV_CMD_DO_SET_MODE
 ACCEPTED, DENIED = mavlink2.MAV_RESULT_ACCEPTED, mavlink2.MAV_RESULT_DENIED
@@ -463,6 +461,7 @@ def test_a_restarted_sitl_starts_from_zero_and_goes_quiet_meanwhile(tmp_path):
 # --- under a flood -------------------------------------------------------------------------------
 
 
+@pytest.mark.alone  # the flood and the SITL parsing it take both cores
 def test_a_flood_of_junk_leaves_telemetry_and_commands_working(tmp_path):
     stats_path = tmp_path / "stats.json"
     sitl, client = start(tmp_path, "--stats-file", str(stats_path), "--log-level", "warning")
