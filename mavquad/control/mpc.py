@@ -176,6 +176,7 @@ class MPCController:
         linear_cost[-n:] = FLOOR_SLACK_LINEAR
         self.tilt_normals = tilt_rows[:, 3:5]
         self.tilt_bound_rad = _TILT_INSCRIBED * tilt_max_rad
+        self.inputs = slice(self._nxv, self._nxv + n * nu)  # δu_0 … δu_{N-1}
         self.first_input = slice(self._nxv, self._nxv + nu)
         self.cost_matrix, self.constraint_matrix = cost, constraints
         self._lower = np.zeros(constraints.shape[0])
@@ -294,8 +295,8 @@ class MPCController:
         if self._plan is None or self._plan_age >= self.horizon:
             return self.lqr.law(x, x_ref0, u_ref0)
         errors, corrections = self._plan  # errors[k]: stage k + 1, corrections[k]: stage k
-        stage = self._plan_age
-        return self.lqr.law(x, x_ref0 + errors[stage - 1], u_ref0 + corrections[stage])
+        age = self._plan_age
+        return self.lqr.law(x, x_ref0 + errors[age - 1], u_ref0 + corrections[age])
 
     def command(self, x, ref_state, ref_wrench, ref_wrench_rate) -> ControlOutput:
         """Solve for this tick; the ref arrays hold horizon + 1 samples from now.
@@ -321,7 +322,7 @@ class MPCController:
             predicted = plan[0]
             info["planned_states"] = plan
             info["active_constraints"] = self.active_constraints(result.x)
-            corrections = result.x[self._nxv : self._nxv + n * NU].reshape(n, NU)
+            corrections = result.x[self.inputs].reshape(n, NU)
             self._plan, self._plan_age = (errors.copy(), corrections.copy()), 0
         else:
             u = self._fallback(x, x_ref[0], u_ref[0])
