@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mavquad.control.mpc import TIMED_OUT
+from mavquad.control.qp import TIMED_OUT
 from mavquad.core.frames import tilt_rad
 
 

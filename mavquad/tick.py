@@ -1,4 +1,5 @@
-"""One control tick, the same object for the in-process runner and for `mavquad fly`.
+"""One control tick, the same object for the in-process runner and for `mavquad fly`, built in
+one place from the settings (`build_tick`).
 
 estimate -> reference window -> controller (in the reference's heading frame) -> guard.  Where
 measurements and time come from is the caller's: `mavquad.sim.runner` on simulated time,
@@ -21,11 +22,14 @@ from itertools import pairwise
 
 import numpy as np
 
-from mavquad.control.common import ControlOutput
+from mavquad.control.common import Controller, ControlOutput
+from mavquad.control.config import ControllerConfig
+from mavquad.core.dynamics import hover_wrench
 from mavquad.core.frames import from_heading_frame, to_heading_frame
+from mavquad.core.vehicle import Vehicle
 from mavquad.estimation.delay import DelayCompensator
 from mavquad.guard import Guard
-from mavquad.planning.flatness import Reference
+from mavquad.planning.flatness import Reference, flat_reference
 
 TICK_STAGES = ("estimate", "reference", "control", "guard")
 
@@ -87,12 +91,48 @@ def command_in_heading_frame(controller, state, ref_state, ref_wrench, ref_wrenc
     return out
 
 
+def log_row(t_s: float, state, ref_state, output: ControlOutput, force_ned, thrust_max_n: float):
+    """One row of `mavquad.analysis.flightlog.LOG_COLUMNS`: the state flown, the reference it
+    answered, the command and its solve, the force estimate."""
+    return (
+        t_s,
+        *state,
+        *ref_state[:3],
+        ref_state[5],
+        *(output.rotor_thrusts_n / thrust_max_n),
+        *output.wrench,
+        *force_ned,
+        output.solve_ms,
+        output.fallback,
+        output.saturated,
+    )
+
+
 class ControlTick:
     """estimate -> reference window -> controller -> guard, for one tick at a time."""
 
-    def __init__(self, controller, estimator: DelayCompensator, plan: Plan, guard: Guard | None):
-        self.controller, self.estimator, self.plan, self.guard = controller, estimator, plan, guard
+    def __init__(
+        self,
+        vehicle: Vehicle,
+        config: ControllerConfig,
+        controller: Controller,
+        estimator: DelayCompensator,
+        guard: Guard | None,
+    ):
+        self.vehicle, self.config = vehicle, config
+        self.controller, self.estimator, self.guard = controller, estimator, guard
         self.preview_ticks = controller.preview_ticks  # the ticks ahead the reference is read
+        self.plan: Plan | None = None
+
+    def plan_for(self, trajectory, span_s: float | None = None) -> Plan:
+        """trajectory's flat reference on the tick grid over span_s (None: the trajectory's
+        duration), and far enough past it for the controller's window on its last tick."""
+        dt_s = self.config.dt_s
+        span_s = trajectory.duration_s if span_s is None else span_s
+        ticks = math.ceil(span_s / dt_s - 1e-9) + self.controller.horizon + 1
+        grid = np.arange(ticks) * dt_s
+        reference = flat_reference(self.vehicle, trajectory, grid, self.config.yaw_return_s)
+        return Plan(trajectory, reference)
 
     def __call__(
         self, measurement, measured_tick: int, now_tick: int, uplink_ticks: int = 0
@@ -119,3 +159,35 @@ class ControlTick:
             for a, b in pairwise((started, estimated, looked_up, solved, time.perf_counter()))
         )
         return TickResult(out, state, force, ref_state[0], trip, stages_ms)
+
+
+def build_tick(
+    vehicle: Vehicle,
+    trajectory,
+    config: ControllerConfig,
+    initial_state: np.ndarray,
+    first_tick: int = 0,
+    *,
+    span_s: float | None = None,
+    initial_wrench=None,
+    max_predict_ticks: int = 25,
+    controller: Controller | None = None,
+) -> ControlTick:
+    """The tick both drivers run, assembled from the settings: config's controller (or
+    `controller`), its estimator started at initial_state measured at first_tick behind the
+    delay compensation (predicting at most max_predict_ticks; initial_wrench: the command
+    before the first, the hover by default), the guard of config.guard (None: unguarded), and
+    the plan of trajectory over span_s, not started."""
+    controller = controller or config.build_controller(vehicle)
+    estimator = DelayCompensator(
+        config.build_estimator(vehicle, initial_state),
+        first_tick,
+        hover_wrench(vehicle) if initial_wrench is None else initial_wrench,
+        max_predict_ticks,
+    )
+    guard = None
+    if config.guard is not None:
+        guard = Guard(config.guard, math.radians(config.tilt_max_deg), config.dt_s)
+    tick = ControlTick(vehicle, config, controller, estimator, guard)
+    tick.plan = tick.plan_for(trajectory, span_s)
+    return tick

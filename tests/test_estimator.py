@@ -22,16 +22,7 @@ def _fly(trajectory, seconds, config=CONFIG, **options):
     x0 = np.zeros(12)
     x0[:3] = trajectory.start_ned
     plant = Plant(VEHICLE, options.pop("wind", None), state=x0)
-    return fly(
-        VEHICLE,
-        plant,
-        config.build_controller(VEHICLE),
-        config.build_estimator(VEHICLE, x0),
-        trajectory,
-        seconds,
-        config.dt_s,
-        **options,
-    )
+    return fly(VEHICLE, plant, config, trajectory, seconds, **options)
 
 
 def test_force_estimate_converges_to_the_drag():

@@ -38,6 +38,7 @@ from sitl.autopilot import AttitudeController, gains_for_vehicle
 
 VEHICLE = load_vehicle("default")
 CONFIG = ControllerConfig()
+LIMITS = CONFIG.plan_limits
 MAV = mavlink2.MAVLink(None, 1, 1)  # an autopilot's codec, to build its messages
 
 
@@ -85,7 +86,7 @@ def test_sequence_shifts_each_segment_to_where_the_last_ended():
 @pytest.mark.parametrize("name", ["hover", "step", "line", "helix", "figure8", "demo"])
 def test_missions_take_off_fly_and_land_smoothly(name):
     home = np.array([3.0, -2.0, 0.5])
-    seq = mission(pattern_segments(name, VEHICLE, CONFIG), home, 1.0, 1.0)
+    seq = mission(pattern_segments(name, VEHICLE, LIMITS), home, 1.0, 1.0)
     names = [segment.name for segment in seq.segments]
     assert names[0] == "takeoff" and names[-1] == "landing"
     assert np.allclose(seq.sample(np.array([0.0])).pos, home)
@@ -99,7 +100,7 @@ def test_missions_take_off_fly_and_land_smoothly(name):
 
 
 def test_the_step_is_the_papers_relative_to_the_hover_point():
-    seq = mission(pattern_segments("step", VEHICLE, CONFIG, 3.0), np.zeros(3), 0.0, 1.0)
+    seq = mission(pattern_segments("step", VEHICLE, LIMITS, 3.0), np.zeros(3), 0.0, 1.0)
     start_s, end_s = seq.span_s("step")
     s = seq.sample(np.array([start_s, end_s - 1e-6]))
     assert np.allclose(s.pos[1] - s.pos[0], (1.0, 1.0, -1.0))  # +1 N, +1 E, +1 m up
@@ -107,12 +108,12 @@ def test_the_step_is_the_papers_relative_to_the_hover_point():
 
 def test_pattern_names_and_durations_are_checked(tmp_path):
     with pytest.raises(ValueError, match="unknown trajectory 'loop'.*hover"):
-        pattern_segments("loop", VEHICLE, CONFIG)
+        pattern_segments("loop", VEHICLE, LIMITS)
     with pytest.raises(ValueError, match="too short for line"):
-        pattern_segments("line", VEHICLE, CONFIG, 2.0)
+        pattern_segments("line", VEHICLE, LIMITS, 2.0)
     path = tmp_path / "wp.toml"
     path.write_text("points_ned = [[0, 0, 0], [2, 0, 0], [2, 2, -1]]\nspeed_mps = 2.0\n")
-    [segment] = pattern_segments(f"waypoints:{path}", VEHICLE, CONFIG)
+    [segment] = pattern_segments(f"waypoints:{path}", VEHICLE, LIMITS)
     assert isinstance(segment.trajectory, Waypoints)
     assert segment.duration_s == segment.trajectory.duration_s
 

@@ -32,6 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "waypoints.toml"
 VEHICLE = load_vehicle()
 CONFIG = ControllerConfig()
+LIMITS = CONFIG.plan_limits
 MAVQUAD = Path(sys.executable).parent / "mavquad"
 CLI_TIMEOUT_S = 60.0  # a refusal takes about 2 s (imports, the plan check); a wait for a
 # heartbeat would take the 120 s asked for below: the check must come before the vehicle
@@ -44,7 +45,7 @@ def write(tmp_path: Path, text: str) -> Path:
 
 
 def test_the_example_file_is_a_plan_the_vehicle_can_fly():
-    [segment] = pattern_segments(f"waypoints:{EXAMPLE}", VEHICLE, CONFIG)
+    [segment] = pattern_segments(f"waypoints:{EXAMPLE}", VEHICLE, LIMITS)
     waypoints = segment.trajectory
     assert isinstance(waypoints, Waypoints) and len(waypoints.points) == 5
     assert waypoints.speed_mps == 1.5
@@ -78,7 +79,7 @@ def test_a_bad_file_is_one_line_naming_the_file_and_the_field(tmp_path, case):
     text, field = BAD_FILES[case]
     path = write(tmp_path, text)
     with pytest.raises(PlanError, match=field) as raised:
-        pattern_segments(f"waypoints:{path}", VEHICLE, CONFIG)
+        pattern_segments(f"waypoints:{path}", VEHICLE, LIMITS)
     message = str(raised.value)
     assert message.startswith(f"waypoint file {path}: ") and "\n" not in message
 
@@ -131,17 +132,17 @@ def test_a_plan_too_fast_is_refused_with_the_fastest_speed_it_can_fly(tmp_path):
     tenth more does not."""
     path = write(tmp_path, "points_ned = [[0, 0, 0], [100, 0, 0]]\nspeed_mps = 50\n")
     with pytest.raises(PlanError) as raised:
-        pattern_segments(f"waypoints:{path}", VEHICLE, CONFIG)
+        pattern_segments(f"waypoints:{path}", VEHICLE, LIMITS)
     message = str(raised.value)
     assert message.startswith(f"waypoint file {path}: the move from points_ned[0] to ")
     assert "of tilt (limit 42°" in message and "\n" not in message
     fastest = float(message.rsplit("speed_mps = ", 1)[1].removesuffix(" or less"))
     assert 5 < fastest < 50
     write(tmp_path, f"points_ned = [[0, 0, 0], [100, 0, 0]]\nspeed_mps = {fastest}\n")
-    pattern_segments(f"waypoints:{path}", VEHICLE, CONFIG)
+    pattern_segments(f"waypoints:{path}", VEHICLE, LIMITS)
     write(tmp_path, f"points_ned = [[0, 0, 0], [100, 0, 0]]\nspeed_mps = {1.1 * fastest}\n")
     with pytest.raises(PlanError, match="of tilt"):
-        pattern_segments(f"waypoints:{path}", VEHICLE, CONFIG)
+        pattern_segments(f"waypoints:{path}", VEHICLE, LIMITS)
 
 
 def test_a_weak_vehicle_cannot_take_off_within_the_limits():
@@ -150,12 +151,12 @@ def test_a_weak_vehicle_cannot_take_off_within_the_limits():
     assert weak.thrust_to_weight == pytest.approx(1.05, abs=0.01)
     refusal = r"trajectory hover: its takeoff needs 1\d\d% of the rotors' total thrust \(limit 92"
     with pytest.raises(PlanError, match=refusal):
-        pattern_segments("hover", weak, CONFIG)
+        pattern_segments("hover", weak, LIMITS)
 
 
 @pytest.mark.parametrize("name", ["hover", "step", "line", "helix", "figure8", "demo"])
 def test_the_built_in_patterns_pass_on_the_default_vehicle(name):
-    assert pattern_segments(name, VEHICLE, CONFIG)  # checked inside; raises if not flyable
+    assert pattern_segments(name, VEHICLE, LIMITS)  # checked inside; raises if not flyable
 
 
 @pytest.mark.parametrize(
@@ -208,17 +209,8 @@ def test_the_rotor_margin_keeps_the_feedback_off_the_rotor_limits():
             sensors = SensorNoise(
                 sigma_position_m=0.02, sigma_attitude_rad=math.radians(0.5), seed=seed
             )
-            log = fly(
-                VEHICLE,
-                Plant(VEHICLE, None, state=np.zeros(12), ground_z_ned_m=10.0),
-                noisy.build_controller(VEHICLE),
-                noisy.build_estimator(VEHICLE, np.zeros(12)),
-                climb,
-                duration + 2.0,
-                noisy.dt_s,
-                sensors,
-                noisy.yaw_return_s,
-            ).log
+            plant = Plant(VEHICLE, None, state=np.zeros(12), ground_z_ned_m=10.0)
+            log = fly(VEHICLE, plant, noisy, climb, duration + 2.0, sensors).log
             wrench = np.vstack([log["thrust_n"], log["tau_x"], log["tau_y"], 0 * log["tau_z"]])
             demand = mixer.rotor_thrusts(wrench) / VEHICLE.motor_thrust_max_n
             print(f"shaped to {share:.2f}, seed {seed}: rotors asked up to {demand.max():.3f}")

@@ -62,7 +62,7 @@ KINDS = {
 def demo_mission(kind, home_ned, yaw_rad: float):
     """The demo mission `mavquad fly` flies from home (the same segments and spans)."""
     vehicle = load_vehicle(kind.vehicle)
-    pattern = pattern_segments("demo", vehicle, ControllerConfig())
+    pattern = pattern_segments("demo", vehicle, ControllerConfig().plan_limits)
     return mission(pattern, home_ned, yaw_rad, TAKEOFF_ALTITUDE_M)
 
 

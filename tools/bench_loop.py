@@ -67,7 +67,7 @@ def pattern_seconds(flight_s: float) -> float:
     vehicle, config = load_vehicle("default"), ControllerConfig()
 
     def total(pattern_s: float) -> float:
-        segments = pattern_segments(TRAJECTORY, vehicle, config, pattern_s)
+        segments = pattern_segments(TRAJECTORY, vehicle, config.plan_limits, pattern_s)
         return mission(segments, [0.0, 0.0, 0.0], 0.0, 1.0).duration_s
 
     pattern_s = flight_s
@@ -163,9 +163,7 @@ def gc_pause(repeats: int = 5) -> dict:
 def in_process_flight(vehicle, config) -> object:
     """A 10 s hover flown in process, kept alive so its objects stay on the heap."""
     plant = Plant(vehicle, state=np.zeros(12), ground_z_ned_m=1.0)
-    controller = config.build_controller(vehicle)
-    estimator = config.build_estimator(vehicle, np.zeros(12))
-    return sim_fly(vehicle, plant, controller, estimator, Hover(np.zeros(3)), 10.0, config.dt_s)
+    return sim_fly(vehicle, plant, config, Hover(np.zeros(3)), 10.0)
 
 
 def host_stalls(seconds: float) -> dict:

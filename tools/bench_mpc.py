@@ -181,15 +181,7 @@ def closed_loop_wall_s(vehicle, config) -> float:
     helix = Helix([0.0, 0.0, -1.0])
     initial = np.zeros(12)
     initial[:3] = helix.start_ned
-    result = fly(
-        vehicle,
-        Plant(vehicle, state=initial),
-        config.build_controller(vehicle),
-        config.build_estimator(vehicle, initial),
-        helix,
-        20.0,
-        config.dt_s,
-    )
+    result = fly(vehicle, Plant(vehicle, state=initial), config, helix, 20.0)
     return result.wall_s
 
 

@@ -24,7 +24,6 @@ from mavquad.core.frames import paper_to_ned
 from mavquad.core.linear import continuous_model
 from mavquad.core.vehicle import Vehicle
 from mavquad.estimation.kalman import MEASURED_POSE, NoiseLevels
-from mavquad.guard import Guard
 from mavquad.planning.flatness import flat_reference
 from mavquad.planning.heading import NoseAlongPath, Spinning, Turned
 from mavquad.planning.paper import STEP_TARGET_PAPER, step_trajectory
@@ -104,7 +103,7 @@ def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConf
         options = {"step_axes": ("x", "y", "z")}
         shaped = _both(
             base,
-            trajectory=step_trajectory(vehicle, base),
+            trajectory=step_trajectory(vehicle, base.plan_limits, base.yaw_return_s),
             duration_s=5.0,
             ground_z_ned_m=5.0,
             metrics_options=options,
@@ -186,7 +185,7 @@ def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConf
         ]
     if name == "mismatch":
         heavy = vehicle.scaled(mass_scale=1.2, inertia_scale=1.3)
-        step = step_trajectory(vehicle, base)
+        step = step_trajectory(vehicle, base.plan_limits, base.yaw_return_s)
         return [
             *(
                 Run(
@@ -222,7 +221,7 @@ def heading_runs(vehicle: Vehicle, base: ControllerConfig, headings_deg) -> list
     turned with it and measured in its heading frame; and, facing north, references whose yaw
     moves: the helix flown nose first, a hover turning 360 deg in 8 s."""
     helix = Helix(paper_to_ned((0.0, 0.0, 1.0)), 1.0, HELIX_PERIOD_S, 0.1)
-    step = step_trajectory(vehicle, base)
+    step = step_trajectory(vehicle, base.plan_limits, base.yaw_return_s)
     runs = []
     for deg in headings_deg:
         heading = math.radians(deg)
@@ -272,19 +271,16 @@ def fly_run(vehicle: Vehicle, run: Run, controller=None):
     plant = Plant(
         run.plant_vehicle or vehicle, run.wind, state=initial, ground_z_ned_m=run.ground_z_ned_m
     )
-    cfg = run.config
+    cfg = run.config if run.guarded else replace(run.config, guard=None)
     result = fly(
         vehicle,
         plant,
-        controller or cfg.build_controller(vehicle),
-        cfg.build_estimator(vehicle, initial),
+        cfg,
         run.trajectory,
         run.duration_s,
-        cfg.dt_s,
         run.sensors,
-        cfg.yaw_return_s,
-        measurement_delay_ticks=run.measurement_delay_ticks,
-        guard=Guard(cfg.guard, math.radians(cfg.tilt_max_deg), cfg.dt_s) if run.guarded else None,
+        run.measurement_delay_ticks,
+        controller=controller,
     )
     metrics = flight_metrics(result.log, cfg.tilt_max_deg, **run.metrics_options)
     metrics["steady_state_error_m"] = steady_state_error_m(result.log, 5.0)

@@ -15,6 +15,7 @@ by the motor time constant (`model_reference`).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -61,6 +62,18 @@ class ControlOutput:
     solve_ms: float = 0.0
     predicted_state: np.ndarray | None = None  # the model's 12-state one tick ahead
     info: dict = field(default_factory=dict)
+
+
+class Controller(Protocol):
+    """What the control tick asks of a controller (`LQRController`, `MPCController`,
+    `OpenLoopController`): the reference samples it reads and the command for a tick."""
+
+    name: str
+    horizon: int  # ticks past now its reference window reaches
+    preview_ticks: np.ndarray  # the ticks ahead it reads the reference at (0 first)
+
+    def command(self, x, ref_state, ref_wrench, ref_wrench_rate) -> ControlOutput:
+        """The command for state x, the reference sampled at `preview_ticks`."""
 
 
 def model_reference(

@@ -24,6 +24,7 @@ from mavquad.estimation.kalman import (
     PassThroughEstimator,
 )
 from mavquad.guard import GuardLimits
+from mavquad.planning.feasibility import Limits
 
 CONTROLLERS = ("mpc", "lqr")
 # The MPC that plans the whole move, the default: DAQP on 2 + 18 x 0.1 s (tools/bench_mpc.py:
@@ -87,6 +88,11 @@ class ControllerConfig:
     @property
     def dt_s(self) -> float:
         return 1.0 / self.rate_hz
+
+    @property
+    def plan_limits(self) -> Limits:
+        """What a plan may ask of the vehicle under this controller's tilt limit."""
+        return Limits.below_tilt_limit(self.tilt_max_deg)
 
     @property
     def grid(self) -> HorizonGrid:

@@ -346,7 +346,12 @@ def run_from_args(args) -> int:
     config = flight_config(args)
     args.controller, args.rate_hz = config.controller, config.rate_hz
     pattern = pattern_segments(
-        args.trajectory, vehicle, config, args.duration, args.takeoff_altitude_m
+        args.trajectory,
+        vehicle,
+        config.plan_limits,
+        args.duration,
+        args.takeoff_altitude_m,
+        config.yaw_return_s,
     )
     log_dir = _log_folder(args.log)
     flight_dir = log_dir

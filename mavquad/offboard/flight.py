@@ -482,7 +482,6 @@ class Flight:
             output,
             self.vehicle,
             config,
-            config.build_controller(self.vehicle),
             self.mission,
             args.lockstep,
             self.recorder,
@@ -995,14 +994,24 @@ class Flight:
         args = self.args
         try:
             check_flyable(
-                args.trajectory, self.pattern, learned, self.config, args.takeoff_altitude_m
+                args.trajectory,
+                self.pattern,
+                learned,
+                self.config.plan_limits,
+                args.takeoff_altitude_m,
+                self.config.yaw_return_s,
             )
             return
         except PlanError as exc:
             beyond = exc
         try:
             self.pattern = pattern_segments(
-                args.trajectory, learned, self.config, args.duration, args.takeoff_altitude_m
+                args.trajectory,
+                learned,
+                self.config.plan_limits,
+                args.duration,
+                args.takeoff_altitude_m,
+                self.config.yaw_return_s,
             )
         except PlanError:
             self._refusal = (

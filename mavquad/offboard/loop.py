@@ -61,15 +61,12 @@ from mavquad.control.config import ControllerConfig
 from mavquad.core.dynamics import hover_wrench
 from mavquad.core.mixer import Mixer
 from mavquad.core.vehicle import Vehicle
-from mavquad.estimation.delay import DelayCompensator
 from mavquad.estimation.hover_thrust import HoverThrustLearner
-from mavquad.guard import Guard
 from mavquad.mavlink.telemetry import STALE_S, Sample, Telemetry
 from mavquad.offboard.outputs import Output
 from mavquad.offboard.recorder import CsvRecorder
 from mavquad.offboard.status import end_status_line
-from mavquad.planning.flatness import flat_reference
-from mavquad.tick import TICK_STAGES, ControlTick, Plan
+from mavquad.tick import TICK_STAGES, Plan, build_tick, log_row
 
 # appended to LOG_COLUMNS: how late the tick started (real time: against its phase-locked time,
 # negative when its sample came early; lockstep: after its sample arrived); the
@@ -125,36 +122,32 @@ class ControlLoop:
         output: Output,
         vehicle: Vehicle,
         config: ControllerConfig,
-        controller,
         trajectory,
         lockstep: bool = False,
         recorder: CsvRecorder | None = None,
     ):
         self.telemetry, self.output, self.vehicle, self.config = telemetry, output, vehicle, config
-        self.controller, self.lockstep, self.recorder = controller, lockstep, recorder
+        self.lockstep, self.recorder = lockstep, recorder
         self.period_s = config.dt_s
-        self.window = controller.horizon + 1  # reference samples per tick
         self.hover = hover_wrench(vehicle)
-        self.hover_share = Mixer.for_vehicle(vehicle).rotor_thrusts(self.hover) / (
-            vehicle.motor_thrust_max_n
-        )
+        rotors = Mixer.for_vehicle(vehicle).rotor_thrusts(self.hover)
+        self._hover_output = ControlOutput(self.hover, rotors, False)  # logged on safe ticks
         self.stats = LoopStats()
-        plan = self._plan(trajectory)
-        self.ref_state = plan.reference.state[0]
         self.sent = 0  # setpoints sent, before and after `start`
         self.delay_s = 0.0  # round-trip delay to compensate (real time), set by the supervisor
         self._t0 = time.monotonic()  # real time: when tick 0 was due (phase-locked)
         self._boot0_ms = telemetry.sample.time_boot_ms  # lockstep: the vehicle's time at tick 0
-        self.estimator = DelayCompensator(
-            config.build_estimator(vehicle, telemetry.sample.state),
+        self.tick = build_tick(
+            vehicle,
+            trajectory,
+            config,
+            telemetry.sample.state,
             self._taken_at(telemetry.sample),
-            self.hover,
-            math.ceil(STALE_S / self.period_s),  # staler than that is not flown on
+            max_predict_ticks=math.ceil(STALE_S / self.period_s),  # staler is not flown on
         )
-        self.guard = None
-        if config.guard is not None:
-            self.guard = Guard(config.guard, math.radians(config.tilt_max_deg), self.period_s)
-        self.tick = ControlTick(controller, self.estimator, plan, None)  # guarded from `start`
+        self.estimator = self.tick.estimator
+        self.guard, self.tick.guard = self.tick.guard, None  # guarded from `start`
+        self.ref_state = self.plan.reference.state[0]
         self.trip: str | None = None  # the guard's reason, once it tripped
         self.vehicle_skipped_ticks = 0  # lockstep: ticks the vehicle ran without our setpoint
         self._estimate_ned = telemetry.sample.state[:3].copy()  # the latest tick's, NED
@@ -195,14 +188,14 @@ class ControlLoop:
     def replan(self, trajectory) -> None:
         """Fly trajectory from the next tick on (its t = 0), e.g. a landing from here."""
         self.hover_learner = None  # its window was on the plan replaced
-        plan = self._plan(trajectory)
+        plan = self.tick.plan_for(trajectory)
         plan.start_tick = self._next_tick()
         self.tick.plan = plan
 
     def reshape(self, trajectory) -> None:
         """Fly trajectory in place of the plan, on the plan's own clock and offset: the same
         mission with a part ahead of now planned anew."""
-        plan = self._plan(trajectory)
+        plan = self.tick.plan_for(trajectory)
         plan.start_tick, plan.offset_ned = self.plan.start_tick, self.plan.offset_ned
         self.tick.plan = plan
 
@@ -231,7 +224,7 @@ class ControlLoop:
     def release(self, trajectory) -> None:
         """After `resume`: fly trajectory; from the next tick, a fresh estimate and the plan's
         clock start."""
-        self.tick.plan = self._plan(trajectory)
+        self.tick.plan = self.tick.plan_for(trajectory)
         self._holding, self._resumed = False, True
 
     def poison_reference(self) -> None:
@@ -298,13 +291,6 @@ class ControlLoop:
             return round(self._boot_ticks(sample))
         taken_s = self.telemetry.fastest_arrival_s(sample) - self.delay_s / 2
         return round((taken_s - self._t0) / self.period_s)
-
-    def _plan(self, trajectory) -> Plan:
-        ticks = math.ceil(trajectory.duration_s / self.period_s) + self.window + 1
-        grid = np.arange(ticks) * self.period_s
-        return Plan(
-            trajectory, flat_reference(self.vehicle, trajectory, grid, self.config.yaw_return_s)
-        )
 
     # --- the loop ---------------------------------------------------------------------------
 
@@ -505,22 +491,17 @@ class ControlLoop:
         stats.safe_ticks += out is None
         if self.recorder is None:
             return
-        if out is None:
-            shares, wrench, solve = self.hover_share, self.hover, (0.0, 0, 0)
-        else:
-            shares = out.rotor_thrusts_n / self.vehicle.motor_thrust_max_n
-            wrench, solve = out.wrench, (out.solve_ms, out.fallback, out.saturated)
         ref = self.plan.state_at(self._sample_k)
         self.recorder.append(
             (
-                self.flight_time_s,
-                *sample.state,
-                *ref[:3],
-                ref[5],
-                *shares,
-                *wrench,
-                *self._force,
-                *solve,
+                *log_row(
+                    self.flight_time_s,
+                    sample.state,
+                    ref,
+                    self._hover_output if out is None else out,
+                    self._force,
+                    self.vehicle.motor_thrust_max_n,
+                ),
                 late_s * 1e3,
                 work_s * 1e3,
                 latency_s * 1e3,

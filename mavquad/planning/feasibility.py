@@ -40,9 +40,9 @@ class Limits:
     rotor_share_max: float = ROTOR_SHARE_MAX
 
     @classmethod
-    def for_controller(cls, config) -> Limits:
-        """The limits of a ControllerConfig: its tilt limit less TILT_MARGIN_DEG."""
-        return cls(math.radians(config.tilt_max_deg - TILT_MARGIN_DEG))
+    def below_tilt_limit(cls, tilt_max_deg: float) -> Limits:
+        """The limits under a controller's tilt limit: TILT_MARGIN_DEG less."""
+        return cls(math.radians(tilt_max_deg - TILT_MARGIN_DEG))
 
     def rotor_share_min(self, vehicle: Vehicle) -> float:
         """Lowest share of full thrust a rotor may be asked for: idle plus the same margin."""

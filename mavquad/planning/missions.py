@@ -10,7 +10,6 @@ The step alone is shaped to the limits, as the paper's step is the fastest the v
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -36,21 +35,20 @@ from mavquad.planning.trajectories import (
 )
 from mavquad.planning.waypoints import fastest_speed_mps, read_waypoints
 
-if TYPE_CHECKING:
-    from mavquad.control.config import ControllerConfig
-
 PATTERNS = ("hover", "step", "line", "helix", "figure8", "waypoints:FILE", "demo")
 
 
 def pattern_segments(
     name: str,
     vehicle: Vehicle,
-    config: ControllerConfig,
+    limits: Limits,
     duration_s: float | None = None,
     takeoff_altitude_m: float = TAKEOFF_ALTITUDE_M,
+    yaw_return_s: float | None = 2.0,
 ) -> list[Segment]:
     """The named flight pattern as segments relative to its own start (see PATTERNS), checked:
-    PlanError if the vehicle could not fly it after a take-off of takeoff_altitude_m.
+    PlanError if the vehicle could not fly it within `limits` after a take-off of
+    takeoff_altitude_m (its heading returning with yaw_return_s, as the controller flies it).
 
     duration_s overrides the time spent in a single pattern (not `demo`); each pattern ends at
     rest.  `waypoints:FILE` reads a waypoint file (`mavquad.planning.waypoints`), its first
@@ -61,7 +59,10 @@ def pattern_segments(
     helix_segment = Segment(helix, 2 * HELIX_PERIOD_S, HELIX_PERIOD_S / 4, name="helix")
     moving_s = 0.0  # how long a pattern that is not eased moves: its shortest duration
     if name == "demo":
-        segments = [Segment(step_trajectory(vehicle, config), 5.0, name="step"), helix_segment]
+        segments = [
+            Segment(step_trajectory(vehicle, limits, yaw_return_s), 5.0, name="step"),
+            helix_segment,
+        ]
     else:
         if name.startswith("waypoints:"):
             waypoints = read_waypoints(name.removeprefix("waypoints:"), takeoff_altitude_m)
@@ -70,7 +71,7 @@ def pattern_segments(
         elif name == "hover":
             segment = Segment(Hover(origin), 10.0)
         elif name == "step":
-            step = step_trajectory(vehicle, config)
+            step = step_trajectory(vehicle, limits, yaw_return_s)
             segment, moving_s = Segment(step, 5.0), step.duration_s
         elif name == "line":  # the paper's line experiment from its start: (0, 1, 3) -> (2, 2, 5)
             line = SmoothMove(origin, paper_to_ned((2, 1, 2)), 4.0, 1.0)
@@ -88,7 +89,7 @@ def pattern_segments(
             )
         kept_s = segment.duration_s if duration_s is None else duration_s
         segments = [Segment(segment.trajectory, kept_s, min(segment.ease_s, kept_s / 2), name)]
-    check_flyable(name, segments, vehicle, config, takeoff_altitude_m)
+    check_flyable(name, segments, vehicle, limits, takeoff_altitude_m, yaw_return_s)
     return segments
 
 
@@ -96,15 +97,15 @@ def check_flyable(
     name: str,
     segments: list[Segment],
     vehicle: Vehicle,
-    config: ControllerConfig,
+    limits: Limits,
     takeoff_altitude_m: float,
+    yaw_return_s: float | None = 2.0,
 ) -> None:
     """PlanError naming the part, the limit and the fix if the vehicle could not fly the
-    pattern `name`, taking off and landing as `mission` does."""
+    pattern `name` within `limits`, taking off and landing as `mission` does."""
     plan = mission(segments, np.zeros(3), 0.0, takeoff_altitude_m)
-    limits = Limits.for_controller(config)
     grid = np.arange(0.0, plan.duration_s + CHECK_DT_S, CHECK_DT_S)
-    reference = flat_reference(vehicle, plan, grid, config.yaw_return_s)
+    reference = flat_reference(vehicle, plan, grid, yaw_return_s)
     found = excess(vehicle, reference, limits, PEAK_TOLERANCE)
     if found is None:
         return
@@ -115,7 +116,7 @@ def check_flyable(
     if isinstance(waypoints, Waypoints):
         local_s = t_s - plan.start_s[index]
         move = max([0] + [i for i, m in enumerate(waypoints.segments) if m.t_start_s <= local_s])
-        speed = fastest_speed_mps(waypoints, vehicle, limits, config.yaw_return_s)
+        speed = fastest_speed_mps(waypoints, vehicle, limits, yaw_return_s)
         if speed < waypoints.speed_mps:
             raise PlanError(
                 f"waypoint file {name.removeprefix('waypoints:')}: the move from "

@@ -19,12 +19,11 @@ STEP_TARGET_PAPER = (1.0, 1.0, 1.0)
 STEP_PROFILE = SCurveProfile(0.2)
 
 
-def step_trajectory(vehicle: Vehicle, config) -> SmoothMove:
-    """The paper's step from rest to (1, 1, 1) m, as fast as the vehicle and the limits of
-    `config` (a ControllerConfig) allow."""
+def step_trajectory(
+    vehicle: Vehicle, limits: Limits, yaw_return_s: float | None = 2.0
+) -> SmoothMove:
+    """The paper's step from rest to (1, 1, 1) m, as fast as the vehicle and `limits` allow
+    (its reference's heading returning with yaw_return_s, as flown)."""
     start, end = np.zeros(3), paper_to_ned(STEP_TARGET_PAPER)
-    limits = Limits.for_controller(config)
-    duration = fastest_feasible_duration(
-        vehicle, start, end, limits, STEP_PROFILE, config.yaw_return_s
-    )
+    duration = fastest_feasible_duration(vehicle, start, end, limits, STEP_PROFILE, yaw_return_s)
     return SmoothMove(start, end, duration, profile=STEP_PROFILE)

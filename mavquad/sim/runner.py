@@ -15,12 +15,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from mavquad.analysis.flightlog import LOG_COLUMNS
+from mavquad.control.common import Controller
+from mavquad.control.config import ControllerConfig
 from mavquad.core.vehicle import Vehicle
-from mavquad.estimation.delay import DelayCompensator
-from mavquad.guard import Guard
-from mavquad.planning.flatness import flat_reference
 from mavquad.sim.physics import Plant
-from mavquad.tick import ControlTick, Plan
+from mavquad.tick import build_tick, log_row
 
 
 @dataclass
@@ -35,28 +34,33 @@ class FlightResult:
 def fly(
     vehicle: Vehicle,
     plant: Plant,
-    controller,
-    estimator,
+    config: ControllerConfig,
     trajectory,
     duration_s: float,
-    control_dt_s: float = 0.01,
     sensors=None,
-    yaw_return_s: float | None = 2.0,
     measurement_delay_ticks: int = 0,
     compensate_delay: bool = True,
-    guard: Guard | None = None,
+    controller: Controller | None = None,
 ) -> FlightResult:
-    """Fly `trajectory` for duration_s with `controller` against `plant`; returns the log.
+    """Fly `trajectory` for duration_s against `plant` with the tick of `config` (its
+    controller, or `controller`; guarded unless config.guard is None); returns the log.
 
     measurement_delay_ticks: telemetry reaches the controller that many periods late; with
     compensate_delay the estimate is predicted forward over it (`DelayCompensator`).  With a
     guard the flight stops at its first trip.
     """
-    ticks = int(round(duration_s / control_dt_s))
-    horizon = getattr(controller, "horizon", 0)
-    t_grid = np.arange(ticks + horizon + 1) * control_dt_s
-    plan = Plan(trajectory, flat_reference(vehicle, trajectory, t_grid, yaw_return_s), 0)
-    tick = ControlTick(controller, DelayCompensator(estimator, 0, plant.wrench()), plan, guard)
+    dt_s = config.dt_s
+    ticks = int(round(duration_s / dt_s))
+    tick = build_tick(
+        vehicle,
+        trajectory,
+        config,
+        plant.state,
+        span_s=ticks * dt_s,
+        initial_wrench=plant.wrench(),
+        controller=controller,
+    )
+    tick.plan.start_tick = 0
     rows = np.zeros((ticks, len(LOG_COLUMNS)))
     thrust_max = vehicle.motor_thrust_max_n
     in_flight = deque()  # measurements on their way to the controller
@@ -73,19 +77,8 @@ def fly(
             trip, rows = result.trip, rows[:k]
             break
         plant.command_rotor_thrusts(out.rotor_thrusts_n)
-        rows[k] = (
-            k * control_dt_s,
-            *truth,
-            *result.ref_state[:3],
-            result.ref_state[5],
-            *(out.rotor_thrusts_n / thrust_max),
-            *out.wrench,
-            *result.force_ned,
-            out.solve_ms,
-            out.fallback,
-            out.saturated,
-        )
-        plant.advance(control_dt_s)
+        rows[k] = log_row(k * dt_s, truth, result.ref_state, out, result.force_ned, thrust_max)
+        plant.advance(dt_s)
         if result.trip is not None:
             trip, rows = result.trip, rows[: k + 1]
             break
