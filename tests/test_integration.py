@@ -84,6 +84,11 @@ def test_step_over_mavlink(tmp_path, profile, lockstep):
     assert metrics["max_tilt_deg"] <= 46.0
     if lockstep:
         assert summary["missed_deadlines"] == 0
+        assert summary["tick_check"] is None  # no deadlines: not timed
+    else:  # the tick timed before take-off, at the flight's rate
+        check = summary["tick_check"]
+        assert check["rate_hz"] == 100.0 and check["ticks"] == 300
+        assert 0 < check["p50_ms"] <= check["p99_ms"]
 
 
 def test_step_with_attitude_setpoints_through_the_px4_loops(tmp_path):

@@ -49,6 +49,7 @@ from mavquad.loopback import (
     sitl_links,
     spawn,
 )
+from mavquad.offboard.rate_check import TICK_SHARE_MAX, TickCost
 from mavquad.planning.missions import pattern_segments
 from mavquad.planning.trajectories import Hover, mission
 from mavquad.sim.physics import Plant
@@ -86,6 +87,8 @@ def fly(rate_hz: float, flight_s: float, lockstep: bool = False) -> dict:
         duration = ("--duration", f"{pattern_seconds(flight_s):.3f}")
         trajectory = ("--trajectory", TRAJECTORY, *duration, *rate)
         fly_cmd = fly_command(port, *trajectory, log_dir=log_dir, lockstep=lockstep)
+        if not lockstep:  # fly every rate, and keep what the check before take-off said of it
+            fly_cmd.append("--no-rate-check")
         quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.PIPE, "text": True}
         sitl = spawn(sitl_cmd, **quiet)
         controller = spawn(fly_cmd, **quiet)
@@ -104,9 +107,10 @@ def fly(rate_hz: float, flight_s: float, lockstep: bool = False) -> dict:
             sitl.terminate()
             sitl_err = sitl.communicate(timeout=10)[1]
             fly_err = controller.communicate(timeout=10)[1]
-        if controller.returncode != 0:
+        summary_path = Path(log_dir) / "summary.json"
+        if not summary_path.exists():  # never flew: nothing to measure
             raise RuntimeError(f"mavquad fly failed:\n{fly_err}\n{sitl_err}")
-        summary = json.loads((Path(log_dir) / "summary.json").read_text())
+        summary = json.loads(summary_path.read_text())  # a lost flight is a result too
         log = read_csv(csv)
     (t0, c0, s0), (t1, c1, s1) = window[0], window[-1]
     # where a tick's time goes: each stage of mavquad.tick (wall time), then the rest of the
@@ -117,6 +121,8 @@ def fly(rate_hz: float, flight_s: float, lockstep: bool = False) -> dict:
     return {
         "rate_hz": rate_hz,
         "lockstep": lockstep,
+        "outcome": summary["outcome"],  # flown; guard: the flight was lost
+        "outcome_reason": summary["outcome_reason"],
         "flown_s": summary["flown_s"],
         "wall_s": summary["wall_s"],
         "real_time_factor": summary["real_time_factor"],
@@ -127,6 +133,7 @@ def fly(rate_hz: float, flight_s: float, lockstep: bool = False) -> dict:
         "work_ms": summary["work_ms"],
         "stages_ms": stages,
         "compute_fits": summary["work_ms"]["p99.9"] < 1e3 / rate_hz,
+        "tick_check": summary["tick_check"],  # `mavquad.offboard.rate_check`: would it fly?
         "latency_ms": summary["latency_ms"],
         "solve_ms": summary["solve_ms"],
         "cpu_share": {"controller": (c1 - c0) / (t1 - t0), "sitl": (s1 - s0) / (t1 - t0)},
@@ -202,7 +209,15 @@ def markdown(result: dict) -> str:
 
     missed, ticks = rt["missed_deadlines"], rt["ticks"]
     tried = ", ".join(
-        f"{r['rate_hz']:g} Hz {100 * r['deadline_share']:.2f} %" for r in result["rate_search"]
+        f"{r['rate_hz']:g} Hz {100 * r['deadline_share']:.2f} %"
+        + ("" if r.get("outcome", "flown") == "flown" else f" ({r['outcome']}: lost)")
+        for r in result["rate_search"]
+    )
+    checked = [r for r in result["rate_search"] if r.get("tick_check")]
+    allowed = ", ".join(
+        f"{r['rate_hz']:g} Hz {'flies' if _fits(r['tick_check']) else 'refused'} "
+        f"({r['tick_check']['p99_ms']:.2f} ms)"
+        for r in checked
     )
     rows = [
         (
@@ -233,6 +248,12 @@ def markdown(result: dict) -> str:
             "≥ 250 Hz",
         ),
         (
+            "`mavquad fly`'s check before take-off (the tick's CPU p99 on the raw step, at most "
+            f"{100 * TICK_SHARE_MAX:.0f} % of the period)",
+            allowed or "not recorded",
+            "refuses what is not held",
+        ),
+        (
             "highest rate whose work fits its period at p99.9",
             _hz(result["max_rate_hz_work_fits_99_9"]),
             "",
@@ -260,6 +281,11 @@ def markdown(result: dict) -> str:
         *(f"| {measure} | {value} | {target} |" for measure, value, target in rows),
     ]
     return "\n".join(lines)
+
+
+def _fits(check: dict) -> bool:
+    """The check's verdict on a flight's recorded tick cost (`rate_check.TickCost.fits`)."""
+    return TickCost(**check).fits
 
 
 def _hz(rate):
@@ -293,7 +319,11 @@ def main() -> int:
     result["gc"] = gc_pause()
     result["realtime_100hz"] = fly(100.0, args.seconds)
     searched = [fly(float(rate), args.rate_seconds) for rate in args.rates.split(",")]
-    held = [r["rate_hz"] for r in searched if r["deadline_share"] >= DEADLINE_SHARE]
+    held = [
+        r["rate_hz"]
+        for r in searched
+        if r["outcome"] == "flown" and r["deadline_share"] >= DEADLINE_SHARE
+    ]
     fits = [r["rate_hz"] for r in searched if r["compute_fits"]]
     result["rate_search"] = searched
     result["max_rate_hz_holding_99_9"] = max(held, default=None)

@@ -28,7 +28,6 @@ from mavquad.analysis.experiments import (
     WIND_50_KMH_MPS,
     WIND_RISE_S,
     Run,
-    SetpointStep,
     fly_run,
 )
 from mavquad.control.config import PLANNED_MOVE, ControllerConfig
@@ -36,6 +35,7 @@ from mavquad.core.frames import paper_to_ned
 from mavquad.core.vehicle import load_vehicle
 from mavquad.planning.bound import time_optimal_move
 from mavquad.planning.paper import PAPER_TABLE_II, STEP_TARGET_PAPER
+from mavquad.planning.trajectories import SetpointStep
 from mavquad.sim.wind import ConstantWind
 
 WIND_SETTLE_S = 8.0

@@ -33,8 +33,8 @@ from mavquad.planning.trajectories import (
     Hover,
     Segment,
     Sequence,
+    SetpointStep,
     SmoothMove,
-    TrajectorySample,
 )
 from mavquad.sim.physics import Plant
 from mavquad.sim.runner import fly
@@ -48,22 +48,6 @@ WIND_RISE_S = 3.0
 LIGHT_W20_MPS = 15 * 0.514444  # MIL-F-8785C light turbulence: 15 knots at 20 ft
 DRYDEN_WIDE_TILT_DEG = 55.0
 RAW_STEP_AT_S = 0.5
-
-
-class SetpointStep:
-    """The paper's own step: the set-point jumps from `start` to `end` at `at_s`, with no
-    feed-forward, so the controller alone decides how to get there (and what to violate)."""
-
-    def __init__(self, start_ned, end_ned, at_s: float):
-        self.start_ned = np.asarray(start_ned, dtype=float)
-        self.end_ned = np.asarray(end_ned, dtype=float)
-        self.at_s = at_s
-
-    def sample(self, t) -> TrajectorySample:
-        t = np.asarray(t, dtype=float)
-        sample = Hover(self.start_ned).sample(t)
-        sample.pos[t >= self.at_s] = self.end_ned
-        return sample
 
 
 @dataclass

@@ -23,6 +23,7 @@ from mavquad.mavlink.transports import LinkError, parse_url
 from mavquad.offboard.flight import EXIT_INTERRUPTED, FAULTS, Flight
 from mavquad.offboard.loop import warn
 from mavquad.offboard.outputs import OUTPUTS
+from mavquad.offboard.rate_check import check_rate, time_tick
 from mavquad.offboard.summary import summarize
 from mavquad.planning.missions import PATTERNS, pattern_segments
 from mavquad.planning.trajectories import TAKEOFF_ALTITUDE_M
@@ -95,6 +96,12 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument(
         "--lockstep", action="store_true", help="one tick per telemetry sample, echoing its time"
+    )
+    parser.add_argument(
+        "--no-rate-check",
+        action="store_true",
+        help="fly a real-time rate even where the tick, timed before take-off, does not fit "
+        "its period (to measure what it does)",
     )
     parser.add_argument(
         "--takeoff-altitude-m",
@@ -353,6 +360,11 @@ def run_from_args(args) -> int:
         args.takeoff_altitude_m,
         config.yaw_return_s,
     )
+    tick_cost = None  # lockstep has no deadlines to fit
+    if not args.lockstep:
+        tick_cost = (
+            time_tick(vehicle, config) if args.no_rate_check else check_rate(vehicle, config)
+        )
     log_dir = _log_folder(args.log)
     flight_dir = log_dir
     try:
@@ -365,6 +377,7 @@ def run_from_args(args) -> int:
             # outside the flight's event loop (which handles signals itself) a signal just ends
             signal.signal(signal.SIGTERM, _interrupt)
             flight = Flight(args, vehicle, config, pattern, flight_dir, signing_key, restarts > 0)
+            flight.tick_cost = tick_cost
             code = asyncio.run(flight.run())
             if flight.recorder is not None and flight.recorder.rows:
                 print(summarize(flight, flight_dir))

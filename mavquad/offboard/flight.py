@@ -102,6 +102,7 @@ from mavquad.mavlink.telemetry import (
 )
 from mavquad.offboard.loop import FLIGHT_COLUMNS, ControlLoop, warn
 from mavquad.offboard.outputs import Autopilot, autopilot_for, make_output
+from mavquad.offboard.rate_check import TickCost
 from mavquad.offboard.recorder import CsvRecorder
 from mavquad.offboard.states import State, StateLog
 from mavquad.offboard.status import Progress, StatusLine, StatusSnapshot
@@ -235,6 +236,7 @@ class Flight:
         self.client: VehicleClient | None = None  # the vehicle's commands, over link
         self.loop: ControlLoop | None = None
         self.recorder: CsvRecorder | None = None
+        self.tick_cost: TickCost | None = None  # the tick timed before take-off (run_from_args)
         self.autopilot: Autopilot | None = None
         self.output_name = args.output
         self.home = np.zeros(3)

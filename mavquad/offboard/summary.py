@@ -44,6 +44,8 @@ def summarize(flight, log_dir: Path) -> str:
         "lockstep": args.lockstep,
         "rate_hz": loop.config.rate_hz,
         "controller_settings": _settings(loop.config),
+        # the tick timed before take-off (`mavquad.offboard.rate_check`; None in lockstep)
+        "tick_check": None if flight.tick_cost is None else asdict(flight.tick_cost),
         **asdict(stats),
         "deadline_share": stats.on_time_share,
         "flown_s": flown_s,

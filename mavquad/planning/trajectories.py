@@ -131,6 +131,22 @@ class Hover:
         return _still(np.asarray(t, dtype=float), self.position_ned, self.yaw)
 
 
+class SetpointStep:
+    """The paper's own step: the set-point jumps from `start` to `end` at `at_s`, with no
+    feed-forward, so the controller alone decides how to get there (and what to violate)."""
+
+    def __init__(self, start_ned, end_ned, at_s: float):
+        self.start_ned = np.asarray(start_ned, dtype=float)
+        self.end_ned = np.asarray(end_ned, dtype=float)
+        self.at_s = at_s
+
+    def sample(self, t) -> TrajectorySample:
+        t = np.asarray(t, dtype=float)
+        sample = Hover(self.start_ned).sample(t)
+        sample.pos[t >= self.at_s] = self.end_ned
+        return sample
+
+
 class SmoothMove:
     """Rest at `start`, move to `end` along a straight line in `duration_s`, rest there.
 

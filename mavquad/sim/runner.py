@@ -24,10 +24,12 @@ from mavquad.tick import build_tick, log_row
 
 @dataclass
 class FlightResult:
-    """A flight's time series (see LOG_COLUMNS), its wall-clock cost, and the guard's trip."""
+    """A flight's time series (see LOG_COLUMNS), its wall-clock cost, the CPU time of each
+    tick (not the plant's; ms, the host's stalls not counted), and the guard's trip."""
 
     log: dict[str, np.ndarray]
     wall_s: float
+    tick_cpu_ms: np.ndarray
     trip: str | None = None  # the guard's first reason; the log ends at that tick
 
 
@@ -62,6 +64,7 @@ def fly(
     )
     tick.plan.start_tick = 0
     rows = np.zeros((ticks, len(LOG_COLUMNS)))
+    tick_cpu_ms = np.zeros(ticks)
     thrust_max = vehicle.motor_thrust_max_n
     in_flight = deque()  # measurements on their way to the controller
     assumed_delay = measurement_delay_ticks if compensate_delay else 0
@@ -71,17 +74,19 @@ def fly(
         truth = plant.state
         in_flight.append(truth if sensors is None else sensors.measure(truth))
         measurement = in_flight.popleft() if len(in_flight) > measurement_delay_ticks else None
+        cpu_s = time.thread_time()
         result = tick(measurement, k - assumed_delay, k)
+        tick_cpu_ms[k] = 1e3 * (time.thread_time() - cpu_s)
         out = result.output
         if out is None:
-            trip, rows = result.trip, rows[:k]
+            trip, rows, tick_cpu_ms = result.trip, rows[:k], tick_cpu_ms[:k]
             break
         plant.command_rotor_thrusts(out.rotor_thrusts_n)
         rows[k] = log_row(k * dt_s, truth, result.ref_state, out, result.force_ned, thrust_max)
         plant.advance(dt_s)
         if result.trip is not None:
-            trip, rows = result.trip, rows[: k + 1]
+            trip, rows, tick_cpu_ms = result.trip, rows[: k + 1], tick_cpu_ms[: k + 1]
             break
     wall_s = time.perf_counter() - started
     log = {name: rows[:, i] for i, name in enumerate(LOG_COLUMNS)}
-    return FlightResult(log, wall_s, trip)
+    return FlightResult(log, wall_s, tick_cpu_ms, trip)
