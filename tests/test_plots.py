@@ -1,5 +1,6 @@
 """Headless tests that the flight figures are written as real PNG files."""
 
+import matplotlib.figure
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from mavquad.analysis.plots import (
     path3d_figure,
     plot_flight,
     plot_openloop,
+    plot_side_by_side,
     time_figure,
     with_errors,
     with_tilt_reference,
@@ -204,3 +206,29 @@ def test_3d_markers_are_named():
     finally:
         plt.close(fig)
     assert legend == ["mpc", "start", "lqr", "reference", "final setpoint"]
+
+
+def test_side_by_side_figure_draws_each_flight_against_the_limits(tmp_path, monkeypatch):
+    """One column per flight; the tilt row carries the tilt limit and the rotor row the idle
+    and full thrust, each as a dashed red line (the figure is kept as it is saved)."""
+    figures = []
+    save = matplotlib.figure.Figure.savefig
+
+    def keep(fig, *args, **kwargs):
+        figures.append(fig)
+        return save(fig, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", keep)
+    logs = {"MPC, raw step": synthetic_log(lag_s=0.4), "LQR, raw step": synthetic_log()}
+    path = plot_side_by_side(logs, tmp_path / "raw_step.png", 45.0, 0.02)
+    assert_pngs([path], {"raw_step.png"})
+    [fig] = figures
+    titles = [ax.get_title() for ax in fig.axes if ax.get_title()]
+    assert titles == list(logs)
+    limits = {
+        round(line.get_ydata()[0], 3)
+        for ax in fig.axes
+        for line in ax.get_lines()
+        if line.get_color() == "tab:red"
+    }
+    assert limits == {45.0, 0.02, 1.0}

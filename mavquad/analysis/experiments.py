@@ -18,7 +18,7 @@ import numpy as np
 
 from mavquad.analysis.flightlog import write_csv
 from mavquad.analysis.metrics import flight_metrics, steady_state_error_m
-from mavquad.analysis.plots import plot_flight, plot_openloop
+from mavquad.analysis.plots import plot_flight, plot_openloop, plot_side_by_side
 from mavquad.control.config import ControllerConfig
 from mavquad.core.frames import paper_to_ned
 from mavquad.core.linear import continuous_model
@@ -66,11 +66,16 @@ class Run:
     initial_offset: tuple = ()  # added to the 12-state at the start (state index, value) pairs
     measurement_delay_ticks: int = 0  # telemetry latency, compensated by the estimator
     guarded: bool = False  # fly with the guard (config.guard); metrics["guard_trip"] says why
+    title: str = ""  # what figures call it ("MPC, raw step"); the label is the key in tables
+
+    @property
+    def name(self) -> str:
+        return self.title or self.label
 
 
 def _both(config: ControllerConfig, **run) -> list[Run]:
     """The same run with MPC and with LQR."""
-    return [Run(c, replace(config, controller=c), **run) for c in ("mpc", "lqr")]
+    return [Run(c, replace(config, controller=c), title=c.upper(), **run) for c in ("mpc", "lqr")]
 
 
 def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConfig) -> list[Run]:
@@ -81,7 +86,8 @@ def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConf
     if name == "openloop":
         # the hover wrench fed forward from a half-degree roll error: nothing pulls it back
         feed_forward = replace(base, controller="openloop", estimator="none")
-        return [Run("openloop", feed_forward, hover, 4.0, initial_offset=((3, math.radians(0.5)),))]
+        tilted = ((3, math.radians(0.5)),)
+        return [Run("openloop", feed_forward, hover, 4.0, initial_offset=tilted, title="open loop")]
     if name == "step":
         # the paper starts at rest at its origin in the air: the ground is 5 m below
         options = {"step_axes": ("x", "y", "z")}
@@ -101,6 +107,7 @@ def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConf
                 5.0 + RAW_STEP_AT_S,
                 ground_z_ned_m=5.0,
                 metrics_options=options,
+                title=f"{c.upper()}, raw step",
             )
             for c in ("mpc", "lqr")
         ]
@@ -132,6 +139,7 @@ def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConf
                     sigma_position_m=0.02, sigma_attitude_rad=math.radians(0.5), seed=seed
                 ),
                 metrics_options={"rmse_after_s": 2.0},
+                title=c.upper(),
             )
             for c in ("mpc", "lqr")
         ]
@@ -150,11 +158,18 @@ def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConf
         # holding against 50 km/h takes 41.5 deg of tilt: with a 45 deg limit the gusts win
         wide = replace(base, tilt_max_deg=DRYDEN_WIDE_TILT_DEG)
         runs = [
-            ("mpc", "mpc", "kalman", base, steady),
-            ("mpc_plain", "mpc", "none", base, steady),
-            ("lqr", "lqr", "kalman", base, steady),
-            ("mpc_dryden", "mpc", "kalman", base, turbulent()),
-            ("mpc_dryden_tilt55", "mpc", "kalman", wide, turbulent()),
+            ("mpc", "MPC", "mpc", "kalman", base, steady),
+            ("mpc_plain", "MPC without the force estimate", "mpc", "none", base, steady),
+            ("lqr", "LQR", "lqr", "kalman", base, steady),
+            ("mpc_dryden", "MPC, Dryden gusts", "mpc", "kalman", base, turbulent()),
+            (
+                "mpc_dryden_tilt55",
+                f"MPC, Dryden gusts, {DRYDEN_WIDE_TILT_DEG:g}° tilt limit",
+                "mpc",
+                "kalman",
+                wide,
+                turbulent(),
+            ),
         ]
         return [
             Run(
@@ -164,8 +179,9 @@ def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConf
                 20.0,
                 wind=wind,
                 metrics_options={"rmse_after_s": 10.0},
+                title=title,
             )
-            for label, c, e, config, wind in runs
+            for label, title, c, e, config, wind in runs
         ]
     if name == "mismatch":
         heavy = vehicle.scaled(mass_scale=1.2, inertia_scale=1.3)
@@ -180,6 +196,7 @@ def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConf
                     plant_vehicle=heavy,
                     ground_z_ned_m=5.0,
                     metrics_options={"step_axes": ("x", "y", "z")},
+                    title=f"{c.upper()}, step",
                 )
                 for c in ("mpc", "lqr")
             ),
@@ -191,6 +208,7 @@ def experiment_runs(name: str, vehicle: Vehicle, seed: int, base: ControllerConf
                     3 * HELIX_PERIOD_S,
                     plant_vehicle=heavy,
                     metrics_options=after_first_period,
+                    title=f"{c.upper()}, helix",
                 )
                 for c in ("mpc", "lqr")
             ),
@@ -224,11 +242,15 @@ def heading_runs(vehicle: Vehicle, base: ControllerConfig, headings_deg) -> list
                     ground_z_ned_m=5.0,
                     metrics_options={**options, "heading_rad": heading},
                     initial_offset=((5, heading),),
+                    title=f"{c.upper()}, {label} at {deg:g}°",
                 )
                 for c in controllers
             ]
     spin = Spinning(Hover(paper_to_ned((0.0, 0.0, 1.0))), HELIX_PERIOD_S)
-    for label, trajectory in (("helix_nose", NoseAlongPath(helix)), ("hover_spin", spin)):
+    for label, title, trajectory in (
+        ("helix_nose", "MPC, helix nose first", NoseAlongPath(helix)),
+        ("hover_spin", "MPC, hover turning", spin),
+    ):
         first_yaw = flat_reference(vehicle, trajectory, np.arange(0.0, 1.0, base.dt_s)).state[0, 5]
         runs.append(
             Run(
@@ -239,6 +261,7 @@ def heading_runs(vehicle: Vehicle, base: ControllerConfig, headings_deg) -> list
                 ground_z_ned_m=5.0,
                 metrics_options={"rmse_after_s": HELIX_PERIOD_S},
                 initial_offset=((5, first_yaw),),
+                title=title,
             )
         )
     return runs
@@ -308,10 +331,23 @@ def run_experiment(
         logs[run.label], metrics[run.label] = fly_run(vehicle, run)
         write_csv(folder / f"{run.label}.csv", logs[run.label])
     result = {"experiment": name, "vehicle": vehicle.name, "seed": seed, "runs": metrics}
+    titled = {run.name: logs[run.label] for run in runs}
     if name == "openloop":
         result["eigenvalues"] = openloop_eigenvalues(vehicle)
         plot_openloop(logs["openloop"], folder)
+    elif name == "step":  # the shaped step overlaid; the raw one side by side, limits drawn
+        raw = [run for run in runs if isinstance(run.trajectory, SetpointStep)]
+        shaped = {n: log for n, log in titled.items() if n not in {r.name for r in raw}}
+        plot_flight(shaped, folder, title=f"shaped step ({vehicle.name})")
+        if raw:
+            plot_side_by_side(
+                {run.name: logs[run.label] for run in raw},
+                folder / "raw_step.png",
+                raw[0].config.tilt_max_deg,
+                vehicle.motor_thrust_min_n / vehicle.motor_thrust_max_n,
+                title=f"the paper's raw step: the set-point jumps ({vehicle.name})",
+            )
     else:
-        plot_flight(logs, folder, title=f"{name} ({vehicle.name})")
+        plot_flight(titled, folder, title=f"{name} ({vehicle.name})")
     (folder / "metrics.json").write_text(json.dumps(result, indent=2))
     return result

@@ -23,7 +23,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from mavquad.core.frames import turn_xy_pairs
+from mavquad.core.frames import tilt_rad, turn_xy_pairs
 
 Log = Mapping[str, np.ndarray]
 
@@ -115,8 +115,7 @@ def _max_tilt_deg(log: Log) -> float | None:
     """Largest angle between body z and world z, acos(cos roll cos pitch), in degrees."""
     if not _has(log, "roll", "pitch") or np.size(log["roll"]) == 0:
         return None
-    cos_tilt = np.cos(np.asarray(log["roll"])) * np.cos(np.asarray(log["pitch"]))
-    return float(np.degrees(np.max(np.arccos(np.clip(cos_tilt, -1.0, 1.0)))))
+    return float(np.degrees(np.max(tilt_rad(np.asarray(log["roll"]), np.asarray(log["pitch"])))))
 
 
 def _tick_count(log: Log, name: str) -> int | None:

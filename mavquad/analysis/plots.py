@@ -25,6 +25,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from mavquad.analysis.flightlog import Phase
+from mavquad.core.frames import tilt_rad
 from mavquad.core.vehicle import GRAVITY_MPS2
 from mavquad.planning.flatness import attitude_and_thrust
 
@@ -355,6 +356,55 @@ def plot_flight(
         _time_figure(logs, INPUT_ROWS, title, out / "inputs.png", phases, INPUT_ROW_HEIGHT_IN),
     ]
     return [p for p in written if p is not None]
+
+
+def plot_side_by_side(
+    logs: Mapping[str, Log],
+    path: str | Path,
+    tilt_max_deg: float,
+    rotor_share_min: float,
+    title: str | None = None,
+) -> Path:
+    """One column per flight (e.g. MPC, LQR on the same step), on shared axes: the position
+    against its reference, the tilt against the controller's limit, each rotor's thrust
+    command (share of its maximum) against its idle and full thrust; written to path."""
+    names = list(logs)
+    fig, axes = plt.subplots(
+        5,
+        len(names),
+        sharex=True,
+        sharey="row",
+        squeeze=False,
+        layout="constrained",
+        figsize=(4.2 * len(names), 9.0),
+    )
+    for column, name in enumerate(names):
+        log = logs[name]
+        t = np.asarray(log["t"])
+        for row, (col, ref_col, label, scale) in enumerate(POSITION_ROWS):
+            ax = axes[row, column]
+            ax.plot(t, scale * np.asarray(log[col]), color="C0", label="flown")
+            ax.plot(t, scale * np.asarray(log[ref_col]), label="set-point", **REF_STYLE)
+            ax.set_ylabel(label if column == 0 else "")
+        ax = axes[3, column]
+        tilt = tilt_rad(np.asarray(log["roll"]), np.asarray(log["pitch"]))
+        ax.plot(t, np.degrees(tilt), color="C0", label="flown")
+        ax.axhline(tilt_max_deg, color="tab:red", linestyle="--", linewidth=1.0, label="limit")
+        ax.set_ylabel("tilt (deg)" if column == 0 else "")
+        ax = axes[4, column]
+        for i in range(4):
+            ax.plot(t, np.asarray(log[f"m{i + 1}"]), color=f"C{i + 1}", label=f"rotor {i + 1}")
+        for bound in (rotor_share_min, 1.0):
+            ax.axhline(bound, color="tab:red", linestyle="--", linewidth=1.0, label="limit")
+        ax.set_ylabel("rotor thrust (share)" if column == 0 else "")
+        ax.set_xlabel("time (s)")
+        axes[0, column].set_title(name)
+        for ax in axes[:, column]:
+            ax.grid(True, alpha=0.3)
+    _legend(fig, axes.ravel())
+    if title:
+        fig.suptitle(title)
+    return _save(fig, Path(path))
 
 
 def _group_axis(ax: plt.Axes, log: Log, rows: tuple, ylabel: str) -> None:

@@ -87,9 +87,12 @@ def quaternion_from_rotation_vector(v) -> tuple[float, float, float, float]:
     return (math.cos(angle / 2), v[0] * s, v[1] * s, v[2] * s)
 
 
-def tilt_rad(roll: float, pitch: float) -> float:
-    """Angle between body z and world z."""
-    return math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch))))
+def tilt_rad(roll, pitch):
+    """Angle between body z and world z: a float, or elementwise for arrays (a flight log's
+    columns); the float path stays in `math`, as the tick calls it each period."""
+    if isinstance(roll, (float, int)) and isinstance(pitch, (float, int)):
+        return math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch))))
+    return np.arccos(np.clip(np.cos(roll) * np.cos(pitch), -1.0, 1.0))
 
 
 def wrap_angle(angle):

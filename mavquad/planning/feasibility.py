@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mavquad.core.frames import tilt_rad
 from mavquad.core.mixer import Mixer
 from mavquad.core.vehicle import Vehicle
 from mavquad.planning.flatness import Reference, attitude_and_thrust, flat_reference
@@ -66,7 +67,7 @@ def demand(vehicle: Vehicle, reference: Reference) -> Demand:
     vel = reference.state[:, 6:9]
     drag_n = -vehicle.drag_factor_kg_per_m * np.linalg.norm(vel, axis=1)[:, None] * vel
     euler, thrust = attitude_and_thrust(reference.thrust_vector_n + drag_n, reference.state[:, 5])
-    tilt = np.arccos(np.clip(np.cos(euler[:, 0]) * np.cos(euler[:, 1]), -1.0, 1.0))
+    tilt = tilt_rad(euler[:, 0], euler[:, 1])
     wrench = np.column_stack([thrust, reference.wrench[:, 1:3], np.zeros(len(thrust))])
     rotor = Mixer.for_vehicle(vehicle).rotor_thrusts(wrench.T) / vehicle.motor_thrust_max_n
     return Demand(tilt, thrust / (4 * vehicle.motor_thrust_max_n), rotor.max(0), rotor.min(0))
