@@ -100,7 +100,7 @@ def test_mpc_equals_lqr_when_no_constraint_is_active():
     window = _hover_window(31)
     mpc_out, lqr_out = mpc.command(x, *window), lqr.command(x, *window)
     assert not mpc_out.fallback and not mpc_out.saturated
-    assert mpc_out.info["active_constraints"] == ()
+    assert mpc.last_active_constraints() == ()
     np.testing.assert_allclose(mpc_out.wrench, lqr_out.wrench, rtol=1e-3, atol=1e-4)
     np.testing.assert_allclose(mpc_out.predicted_state, lqr_out.predicted_state, atol=1e-5)
 
@@ -109,10 +109,11 @@ def test_mpc_plans_within_the_rotor_limits_that_the_lqr_law_exceeds():
     """A 3 m error: the LQR law asks 12 N past a rotor's limit; the QP plans on the limit."""
     x, window = _state(_position_offset(3.0)), _hover_window(21)
     assert _rotor_excess_n(_lqr_wrench(x, window)) > 5.0
-    out = _mpc().command(x, *window)
+    mpc = _mpc()
+    out = mpc.command(x, *window)
     assert out.info["status"] == "solved" and not out.fallback
     assert _rotor_excess_n(out.info["planned_wrench"]) <= ROTOR_TOLERANCE_N
-    assert "rotors" in out.info["active_constraints"]
+    assert "rotors" in mpc.last_active_constraints()
 
 
 def test_mpc_plan_holds_a_tilt_that_the_unlimited_plan_exceeds():
@@ -120,8 +121,9 @@ def test_mpc_plan_holds_a_tilt_that_the_unlimited_plan_exceeds():
     x, window = _state(_position_offset(2.0)), _hover_window(21)
     unlimited = _mpc(tilt_max_rad=math.radians(89)).command(x, *window)
     assert _plan_tilt_rad(unlimited) > TILT + 0.2
-    limited = _mpc().command(x, *window)
-    assert not limited.fallback and "tilt" in limited.info["active_constraints"]
+    mpc = _mpc()
+    limited = mpc.command(x, *window)
+    assert not limited.fallback and "tilt" in mpc.last_active_constraints()
     assert _plan_tilt_rad(limited) <= TILT + 1e-3
 
 

@@ -76,7 +76,7 @@ def test_backends_agree_with_the_exact_solution(solver, grid, dy_m, constrained)
     exact_u, exact_active = ExactQP(mpc).solve(x, window)
     assert exact_active == constrained
     assert out.info["status"] == SOLVED
-    assert bool(out.info["active_constraints"]) == constrained
+    assert bool(mpc.last_active_constraints()) == constrained
     distance = _share_of_full_scale(out.info["planned_wrench"], exact_u, mpc.mixer)
     assert distance <= AGREEMENT[solver, grid]
 
@@ -90,7 +90,7 @@ def test_mpc_equals_lqr_where_no_constraint_is_active_on_every_grid(solver, grid
     x, window = _state(0.3, vy_mps=0.3), _hover_window(grid)
     mpc = _mpc(solver, grid)
     out = mpc.command(x, *window)
-    assert out.info["active_constraints"] == ()
+    assert mpc.last_active_constraints() == ()
     x_ref, u_ref = model_reference(MODEL, VEHICLE.motor_time_constant_s, *window)
     lqr_u = LQRController(VEHICLE, MODEL).law(x, x_ref[0], u_ref[0])
     assert (

@@ -121,6 +121,7 @@ class MPCController:
         self.fallback_count = self.timeout_count = 0
         self._plan: tuple[np.ndarray, np.ndarray] | None = None  # the last solved (e, δu)
         self._plan_age = 0  # commands since it was solved
+        self._last_solved = None  # (TickData, corrections, errors) of the last solved tick
         self.solver = solver
         self.eps = DEFAULT_TOLERANCE[solver] if eps is None else eps
         self.max_iter = DEFAULT_MAX_ITER[solver] if max_iter is None else max_iter
@@ -160,6 +161,12 @@ class MPCController:
         }
         return tuple(name for name, active in touching.items() if active)
 
+    def last_active_constraints(self) -> tuple[str, ...]:
+        """The constraint groups the last solved plan touches (`active_constraints`)."""
+        if self._last_solved is None:
+            return ()
+        return self.active_constraints(*self._last_solved)
+
     def rotor_excess_n(self, wrench: np.ndarray) -> float:
         """How far the rotor thrusts a wrench needs lie outside the limits (0 when inside)."""
         mixer = self.mixer
@@ -188,7 +195,8 @@ class MPCController:
 
         info: "status" (SOLVED, the backend's, TIMED_OUT or ROTOR_LIMITS_MISSED),
         "iterations", "planned_wrench" (before the mixer clips it); on a solved tick also
-        "planned_states" (the plan's 12-states at nodes 1..N) and "active_constraints".
+        "planned_states" (the plan's 12-states at nodes 1..N).  Which constraints the plan
+        touches is asked after (`last_active_constraints`): no tick needs it to fly.
         """
         started = time.perf_counter()
         data, x_ref, u_ref = self.tick_data(x, ref_state, ref_wrench, ref_wrench_rate)
@@ -204,9 +212,7 @@ class MPCController:
             plan = x_ref[1:, :NX] + answer.errors[:, :NX]
             predicted = plan[0]
             info["planned_states"] = plan
-            info["active_constraints"] = self.active_constraints(
-                data, answer.corrections, answer.errors
-            )
+            self._last_solved = (data, answer.corrections, answer.errors)
             errors = np.vstack([data.error0, answer.errors])
             self._plan, self._plan_age = (errors, answer.corrections.copy()), 0
         else:

@@ -157,6 +157,11 @@ def turn_xy_pairs(values: np.ndarray, first_indices, angle_rad: float) -> np.nda
     angle_rad about z: the coordinates of the same vectors in axes turned by -angle_rad."""
     c, s = math.cos(angle_rad), math.sin(angle_rad)
     out = np.array(values, dtype=float, copy=True)
+    if out.ndim == 1:  # one vector, each tick: Python floats, not 0-d array arithmetic
+        for i in first_indices:
+            x, y = float(out[i]), float(out[i + 1])
+            out[i], out[i + 1] = c * x - s * y, s * x + c * y
+        return out
     for i in first_indices:
         x, y = values[..., i], values[..., i + 1]
         out[..., i] = c * x - s * y
