@@ -15,9 +15,9 @@ from pathlib import Path
 import pytest
 
 from mavquad.analysis.campaign.draws import draw_parameters
-from mavquad.analysis.campaign.flight import TIMING_COLUMNS
+from mavquad.analysis.campaign.flight import TIMING_COLUMNS, fly_one
 from mavquad.analysis.campaign.runner import CampaignError, read_rows, run_campaign
-from mavquad.analysis.campaign.spec import Draw, load_spec
+from mavquad.analysis.campaign.spec import Draw, SpecError, load_spec
 
 distributed = pytest.importorskip("distributed")
 
@@ -275,3 +275,32 @@ def test_resume_flies_only_what_is_missing(serial, tiny, tmp_path):
     other = dataclasses.replace(tiny, seed=tiny.seed + 1)
     with pytest.raises(CampaignError, match="different campaign"):
         run_campaign(other, tmp_path, workers=0, resume=True, say=lambda line: None)
+
+
+def test_a_rotorpy_campaign_flies_rotorpys_multirotor_on_the_same_draws(tiny):
+    """plant = "rotorpy": the same draws flown on RotorPy's hummingbird in process, with the
+    vehicle file derived from it; the rows differ from the built-in plant's flown with that
+    file, so the plant was RotorPy's."""
+    pytest.importorskip("rotorpy")
+    draws = {k: v for k, v in tiny.draws.items() if k != "motor_tau_scale"}
+    rotorpy = dataclasses.replace(
+        tiny, flights=1, plant="rotorpy", vehicle="rotorpy_hummingbird", draws=draws
+    )
+    builtin = dataclasses.replace(rotorpy, plant="builtin")
+    row, log = fly_one(rotorpy, 0, "mpc")
+    same_draws, _ = fly_one(builtin, 0, "mpc")
+    assert row["status"] == "ok" == same_draws["status"], (row["reason"], same_draws["reason"])
+    assert row["mass_scale"] == same_draws["mass_scale"]
+    assert row["rmse_m"] < 0.1 and row["rmse_m"] != same_draws["rmse_m"]
+    assert log["t"][-1] >= rotorpy.duration_s - 0.02
+
+
+def test_a_rotorpy_spec_takes_its_vehicle_file_and_refuses_a_motor_time_constant(tmp_path):
+    pytest.importorskip("rotorpy")
+    spec = tmp_path / "rotorpy.toml"
+    head = '[campaign]\nname = "r"\nflights = 1\ntrajectory = "hover"\nduration_s = 1.0\n'
+    spec.write_text(head + 'plant = "rotorpy"\nrotorpy_vehicle = "px4_sihsim_quadx"\n')
+    assert load_spec(spec).vehicle == "rotorpy_px4_sihsim_quadx"
+    spec.write_text(head + 'plant = "rotorpy"\n[draws]\nmotor_tau_scale = 2.0\n')
+    with pytest.raises(SpecError, match=r"motor_tau_scale: RotorPy's rotors keep their own"):
+        load_spec(spec)

@@ -25,9 +25,9 @@ pytest.importorskip(
 from mavquad.core.mixer import Mixer  # noqa: E402
 from mavquad.core.vehicle import load_vehicle  # noqa: E402
 from mavquad.loopback import free_udp_port, stop  # noqa: E402
+from mavquad.sim.rotorpy_plant import RotorPyPlant, rotor_order, rotorpy_params  # noqa: E402
 from mavquad.sim.wind import ConstantWind  # noqa: E402
 from sitl.plants import ROTORPY_VEHICLES, rotorpy_disagreement  # noqa: E402
-from sitl.plants.rotorpy_plant import RotorPyPlant, rotor_order, rotorpy_params  # noqa: E402
 
 PYTHON = sys.executable
 DT_S = 0.005  # the 200 Hz physics RotorPy is flown at

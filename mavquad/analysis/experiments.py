@@ -37,6 +37,7 @@ from mavquad.planning.trajectories import (
     SmoothMove,
 )
 from mavquad.sim.physics import Plant
+from mavquad.sim.rotorpy_plant import RotorPyBody
 from mavquad.sim.runner import fly
 from mavquad.sim.sensors import SensorNoise
 from mavquad.sim.wind import CompositeWind, ConstantWind, DrydenTurbulence
@@ -67,6 +68,7 @@ class Run:
     measurement_delay_ticks: int = 0  # telemetry latency, compensated by the estimator
     guarded: bool = False  # fly with the guard (config.guard); metrics["guard_trip"] says why
     title: str = ""  # what figures call it ("MPC, raw step"); the label is the key in tables
+    rotorpy: RotorPyBody | None = None  # fly RotorPy's multirotor instead of the built-in plant
 
     @property
     def name(self) -> str:
@@ -275,9 +277,11 @@ def fly_run(vehicle: Vehicle, run: Run, controller=None):
     initial[:3] = start
     for index, value in run.initial_offset:
         initial[index] += value
-    plant = Plant(
-        run.plant_vehicle or vehicle, run.wind, state=initial, ground_z_ned_m=run.ground_z_ned_m
-    )
+    if run.rotorpy is not None:
+        plant = run.rotorpy.plant(vehicle, run.wind, initial, run.ground_z_ned_m)
+    else:
+        body = run.plant_vehicle or vehicle
+        plant = Plant(body, run.wind, state=initial, ground_z_ned_m=run.ground_z_ned_m)
     cfg = run.config if run.guarded else replace(run.config, guard=None)
     result = fly(
         vehicle,

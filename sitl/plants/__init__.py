@@ -12,21 +12,13 @@ from typing import TYPE_CHECKING
 
 from mavquad.core.vehicle import Vehicle
 from mavquad.sim.physics import Plant
+from mavquad.sim.rotorpy_plant import ROTORPY_VEHICLES, RotorPyPlant, rotorpy_params
 
 if TYPE_CHECKING:
     from sitl.config import SitlConfig
-    from sitl.plants.rotorpy_plant import RotorPyPlant
 
 PHYSICS = ("builtin", "rotorpy")
-# RotorPy's vehicles (rotorpy/vehicles/<name>_params.py) -> the mavquad vehicle file derived
-# from each, which the SITL's own loops and the controller fly it with
-ROTORPY_VEHICLES = {
-    "hummingbird": "rotorpy_hummingbird",
-    "px4_sihsim_quadx": "rotorpy_px4_sihsim_quadx",
-    "crazyflie": "crazyflie",
-}
 MISMATCH_RTOL = 0.05  # mass or inertia further than this from RotorPy's: another vehicle
-ROTORPY_MISSING = "--physics rotorpy needs the rotorpy package: pip install -e '.[rotorpy]'"
 
 
 def vehicle_file(config: SitlConfig) -> str:
@@ -43,10 +35,6 @@ def build_plant(config: SitlConfig, vehicle: Vehicle, wind, state) -> Plant | Ro
         scaled = (mass_scale, inertia_scale) != (1.0, 1.0)
         body = vehicle.scaled(mass_scale, inertia_scale) if scaled else vehicle
         return Plant(body, wind, config.physics_dt_s, state)
-    try:
-        from sitl.plants.rotorpy_plant import RotorPyPlant, rotorpy_params
-    except ImportError as exc:
-        raise ValueError(f"{ROTORPY_MISSING} ({exc})") from None
     log = logging.getLogger("sitl")
     disagreement = rotorpy_disagreement(
         config.rotorpy_vehicle, vehicle, rotorpy_params(config.rotorpy_vehicle)

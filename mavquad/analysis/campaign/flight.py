@@ -23,6 +23,7 @@ from mavquad.control.config import ControllerConfig
 from mavquad.core.vehicle import Vehicle, load_vehicle
 from mavquad.planning.heading import Turned
 from mavquad.planning.trajectories import Segment, Sequence
+from mavquad.sim.rotorpy_plant import RotorPyBody
 from mavquad.sim.sensors import SensorNoise
 from mavquad.sim.wind import CompositeWind, ConstantWind, DrydenTurbulence
 
@@ -140,12 +141,16 @@ def build_run(spec: Spec, index: int, controller: str, p: dict) -> Run:
         (0, 1, 2, 5), ("offset_north_m", "offset_east_m", "offset_down_m", None), strict=True
     )
     initial = tuple((i, heading if q is None else p[q]) for i, q in offsets)
+    rotorpy = None
+    if spec.plant == "rotorpy":
+        rotorpy = RotorPyBody(spec.rotorpy_vehicle, p["mass_scale"], p["inertia_scale"])
     return Run(
         f"{controller}_{index}",
         config,
         trajectory,
         spec.duration_s,
-        plant_vehicle=_plant_vehicle(vehicle, p),
+        plant_vehicle=None if rotorpy else _plant_vehicle(vehicle, p),
+        rotorpy=rotorpy,
         wind=_wind(p, stream_seed(spec.seed, index, "turbulence")),
         sensors=Telemetry(
             sensors, p["loss_fraction"], loss_generator(spec.seed, index), spec.wall_limit_s

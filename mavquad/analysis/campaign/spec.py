@@ -6,6 +6,7 @@ per mistake, so a bad spec never reaches a worker.
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -13,12 +14,15 @@ from pathlib import Path
 
 from mavquad.control.config import CONTROLLERS
 from mavquad.core.vehicle import VehicleError, load_vehicle
+from mavquad.sim.rotorpy_plant import ROTORPY_MISSING, ROTORPY_VEHICLES
 
 TRAJECTORIES = ("hover", "helix", "step", "line")
 # "default": the controllers' own Kalman filter; "noise": the noise experiment's (pose only,
 # told the paper's sensor noise, estimating the force more slowly to match)
 FILTERS = ("default", "noise")
-PLANTS = ("builtin",)
+# the plant flown in process: mavquad's own physics, or RotorPy's Multirotor (its `rotorpy_vehicle`,
+# flown with the vehicle file derived from it unless `vehicle` names another)
+PLANTS = ("builtin", "rotorpy")
 # every quantity a flight can draw, with the value it has when the spec does not name it
 QUANTITIES = {
     "wind_speed_mps": 0.0,  # steady wind, arriving over wind_rise_s
@@ -61,6 +65,7 @@ CAMPAIGN_KEYS = {
     "rmse_after_s",
     "vehicle",
     "plant",
+    "rotorpy_vehicle",
     "horizon",
     "wall_limit_s",
     "filter",
@@ -95,6 +100,7 @@ class Spec:
     rmse_after_s: float
     vehicle: str = "default"
     plant: str = "builtin"
+    rotorpy_vehicle: str = "hummingbird"
     horizon: int = 20
     wall_limit_s: float = 120.0
     filter: str = "default"
@@ -179,9 +185,16 @@ def _campaign(table: dict, errors: list[str]) -> dict:
     ):
         value = table.get(key, default)
         if value not in choices:
-            hint = " (RotorPy runs only under mavquad-sitl)" if key == "plant" else ""
-            errors.append(f"[campaign] {key}: one of {list(choices)}, got {value!r}{hint}")
+            errors.append(f"[campaign] {key}: one of {list(choices)}, got {value!r}")
         out[key] = value
+    rotorpy_vehicle = table.get("rotorpy_vehicle", "hummingbird")
+    if rotorpy_vehicle not in ROTORPY_VEHICLES:
+        errors.append(
+            f"[campaign] rotorpy_vehicle: one of {list(ROTORPY_VEHICLES)}, got {rotorpy_vehicle!r}"
+        )
+    out["rotorpy_vehicle"] = rotorpy_vehicle
+    if out["plant"] == "rotorpy" and importlib.util.find_spec("rotorpy") is None:
+        errors.append(f"[campaign] plant: {ROTORPY_MISSING}")
     for key, default in (("duration_s", None), ("rmse_after_s", 0.0), ("wall_limit_s", 120.0)):
         value = table.get(key, default)
         if not _number(value) or value < 0 or (key != "rmse_after_s" and value == 0):
@@ -190,7 +203,8 @@ def _campaign(table: dict, errors: list[str]) -> dict:
     durations = _number(out["duration_s"]) and _number(out["rmse_after_s"])
     if durations and out["rmse_after_s"] >= out["duration_s"]:
         errors.append("[campaign] rmse_after_s: must be shorter than duration_s")
-    vehicle = table.get("vehicle", "default")
+    own_file = ROTORPY_VEHICLES.get(rotorpy_vehicle, "default")
+    vehicle = table.get("vehicle", own_file if out["plant"] == "rotorpy" else "default")
     if not isinstance(vehicle, str):
         errors.append(f"[campaign] vehicle: a shipped vehicle name or a TOML path, got {vehicle!r}")
     else:
@@ -216,6 +230,11 @@ def parse_spec(data: dict, path: str = "<spec>") -> Spec:
         if (draw := _draw(name, value, errors)) is not None:
             _check_bounds(name, draw, errors)
             draws[name] = draw
+    if campaign["plant"] == "rotorpy" and "motor_tau_scale" in draws:
+        errors.append(
+            "[draws] motor_tau_scale: RotorPy's rotors keep their own time constant "
+            "(its params); draw it on the builtin plant"
+        )
     summary = data.get("summary", {})
     for key in sorted(set(summary) - SUMMARY_KEYS):
         errors.append(f"[summary] {key}: unknown key (known: {', '.join(sorted(SUMMARY_KEYS))})")

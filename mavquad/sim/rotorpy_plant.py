@@ -1,4 +1,5 @@
-"""RotorPy's `Multirotor` as the SITL's plant, with the interface of `mavquad.sim.physics.Plant`.
+"""RotorPy's `Multirotor` as a plant with the interface of `mavquad.sim.physics.Plant`: the
+SITL's (`--physics rotorpy`) and an in-process flight's (a campaign's `plant = "rotorpy"`).
 
 RotorPy integrates its own model (rotor lag, ω² thrust and drag torque, parasitic and rotor drag,
 induced inflow, translational lift) with its own parameters (rotorpy/vehicles/<name>_params.py),
@@ -14,10 +15,11 @@ from __future__ import annotations
 
 import copy
 import importlib
+import importlib.util
 import math
+from dataclasses import dataclass
 
 import numpy as np
-from rotorpy.vehicles.multirotor import Multirotor
 from scipy.spatial.transform import Rotation
 
 from mavquad.core.frames import euler_from_rotation, rotation_body_to_ned, wrap_angle
@@ -25,13 +27,29 @@ from mavquad.core.mixer import mixer_matrix
 from mavquad.core.vehicle import Vehicle
 from mavquad.sim.physics import resting_on_ground
 
+# RotorPy's vehicles (rotorpy/vehicles/<name>_params.py) -> the mavquad vehicle file derived
+# from each, which the SITL's own loops and the controller fly it with
+ROTORPY_VEHICLES = {
+    "hummingbird": "rotorpy_hummingbird",
+    "px4_sihsim_quadx": "rotorpy_px4_sihsim_quadx",
+    "crazyflie": "crazyflie",
+}
 # NWU -> NED and FLU -> FRD: a half turn about x, i.e. diag(1, -1, -1); its own inverse
 FLIP = np.round(rotation_body_to_ned(math.pi, 0.0, 0.0))
 ARM_ANGLE_TOLERANCE_RAD = math.radians(5.0)  # a rotor of the model sits where one of the plant's
+ROTORPY_MISSING = "RotorPy's plant needs the rotorpy package: pip install -e '.[rotorpy]'"
+
+
+def _require_rotorpy() -> None:
+    """ValueError naming the extra when rotorpy is not installed (it is imported only when a
+    plant is made, so that this module's names are there without it)."""
+    if importlib.util.find_spec("rotorpy") is None:
+        raise ValueError(ROTORPY_MISSING)
 
 
 def rotorpy_params(name: str, mass_scale: float = 1.0, inertia_scale: float = 1.0) -> dict:
     """A copy of RotorPy's quad_params for one of its vehicles, mass and inertia scaled."""
+    _require_rotorpy()
     try:
         module = importlib.import_module(f"rotorpy.vehicles.{name}_params")
     except ModuleNotFoundError:
@@ -74,6 +92,27 @@ def rotor_order(vehicle: Vehicle, params: dict) -> tuple[int, ...]:
     return tuple(order)
 
 
+@dataclass(frozen=True)
+class RotorPyBody:
+    """Which RotorPy vehicle an in-process flight flies, its mass and inertia scaled."""
+
+    name: str
+    mass_scale: float = 1.0
+    inertia_scale: float = 1.0
+
+    def plant(self, vehicle: Vehicle, wind, state, ground_z_ned_m: float) -> RotorPyPlant:
+        """Its plant at 1 kHz, flown with the vehicle file `vehicle`, started in state."""
+        return RotorPyPlant(
+            self.name,
+            vehicle,
+            wind,
+            state=state,
+            mass_scale=self.mass_scale,
+            inertia_scale=self.inertia_scale,
+            ground_z_ned_m=ground_z_ned_m,
+        )
+
+
 class RotorPyPlant:
     """One RotorPy multirotor on simulated time; commands are rotor thrusts (N) in mixer order."""
 
@@ -98,6 +137,8 @@ class RotorPyPlant:
         self.physics_dt_s = physics_dt_s
         self.t_s = 0.0
         self.ground_z_ned_m = ground_z_ned_m
+        from rotorpy.vehicles.multirotor import Multirotor
+
         self.multirotor = Multirotor(params, control_abstraction="cmd_motor_thrusts")
         self._w_min, self._w_max = params["rotor_speed_min"], params["rotor_speed_max"]
         self._k_thrust = params["k_eta"]
