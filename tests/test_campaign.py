@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from mavquad.analysis.campaign import over_mavlink
 from mavquad.analysis.campaign.draws import draw_parameters
 from mavquad.analysis.campaign.flight import TIMING_COLUMNS, fly_one
 from mavquad.analysis.campaign.runner import CampaignError, read_rows, run_campaign
@@ -304,3 +305,33 @@ def test_a_rotorpy_spec_takes_its_vehicle_file_and_refuses_a_motor_time_constant
     spec.write_text(head + 'plant = "rotorpy"\n[draws]\nmotor_tau_scale = 2.0\n')
     with pytest.raises(SpecError, match=r"motor_tau_scale: RotorPy's rotors keep their own"):
         load_spec(spec)
+
+
+def test_over_mavlink_a_flight_is_a_sitl_and_fly_pair_measured_over_its_pattern(tiny):
+    """--over-mavlink: a draw is a lockstep mavquad-sitl + mavquad fly pair (take-off,
+    pattern, landing) whose row is measured over the pattern alone, with the draw's values."""
+    draws = {k: v for k, v in tiny.draws.items() if k in over_mavlink.DRAWN}
+    spec = dataclasses.replace(
+        tiny, flights=1, controllers=("mpc",), draws=draws, over_mavlink=True, duration_s=2.0
+    )
+    row, log = fly_one(spec, 0, "mpc")
+    assert row["status"] == "ok", row["reason"]
+    assert {k: row[k] for k in draw_parameters(spec, 0)} == draw_parameters(spec, 0)
+    assert 0 < row["rmse_m"] < 0.1 and row["flown_s"] >= 1.9  # the pattern, not take-off
+    assert 0.0 <= log["t"][0] < 0.01 and log["t"][-1] < spec.duration_s  # its first tick on
+
+
+def test_over_mavlink_a_quantity_the_sitl_cannot_draw_is_refused_before_any_flight(tmp_path):
+    out = tmp_path / "out"
+    done = subprocess.run(
+        [BIN / "mavquad", "campaign", TINY, "--over-mavlink", "--out", out],
+        capture_output=True,
+        text=True,
+        timeout=WAIT_S,
+    )
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 3, done.stderr  # tiny draws an offset, delay and loss
+    for line, name in zip(lines, ("offset_north_m", "delay_ticks", "loss_fraction"), strict=True):
+        assert f"{name}: not drawn over MAVLink" in line
+    assert not out.exists()

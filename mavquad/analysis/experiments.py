@@ -269,6 +269,9 @@ def heading_runs(vehicle: Vehicle, base: ControllerConfig, headings_deg) -> list
     return runs
 
 
+STEADY_LAST_S = 5.0  # the steady-state error: the mean error over a flight's last seconds
+
+
 def fly_run(vehicle: Vehicle, run: Run, controller=None):
     """Fly one run in process (with `controller` instead of the configured one, if given);
     returns (log, metrics)."""
@@ -294,7 +297,7 @@ def fly_run(vehicle: Vehicle, run: Run, controller=None):
         controller=controller,
     )
     metrics = flight_metrics(result.log, cfg.tilt_max_deg, **run.metrics_options)
-    metrics["steady_state_error_m"] = steady_state_error_m(result.log, 5.0)
+    metrics["steady_state_error_m"] = steady_state_error_m(result.log, STEADY_LAST_S)
     metrics["wall_s"] = result.wall_s
     metrics["real_time_factor"] = run.duration_s / result.wall_s
     if run.guarded:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 DESCRIPTION = (
@@ -30,6 +31,12 @@ def add_arguments(parser) -> None:
         help="local worker processes (default: the cores; 0: in this process, without Dask)",
     )
     where.add_argument("--scheduler", help="a running Dask scheduler, e.g. tcp://host:8786")
+    parser.add_argument(
+        "--over-mavlink",
+        action="store_true",
+        help="fly each draw as a mavquad-sitl + mavquad fly pair in lockstep on loopback "
+        "(take-off, pattern, landing), not in process",
+    )
     parser.add_argument("--resume", action="store_true", help="fly only what OUT is missing")
     parser.add_argument(
         "--replay", type=int, metavar="INDEX", help="fly draw INDEX alone, write its log and plots"
@@ -59,10 +66,16 @@ def _replay(spec, index: int, out: Path) -> int:
 
 def run_from_args(args) -> int:
     from mavquad.analysis.campaign.runner import run_campaign
-    from mavquad.analysis.campaign.spec import load_spec
+    from mavquad.analysis.campaign.spec import SpecError, load_spec
     from mavquad.analysis.campaign.summary import summarize
 
     spec = load_spec(args.spec, args.flights, args.seed)
+    if args.over_mavlink:
+        from mavquad.analysis.campaign.over_mavlink import check
+
+        if errors := check(spec):
+            raise SpecError("\n".join(f"{spec.path}: {line}" for line in errors))
+        spec = replace(spec, over_mavlink=True)
     out = Path(args.out or f"out/campaign-{spec.name}")
     if args.replay is not None:
         return _replay(spec, args.replay, out)

@@ -11,7 +11,8 @@ import numpy as np
 
 from mavquad.analysis.campaign.spec import QUANTITIES, Draw, Spec
 
-STREAMS = ("draws", "sensors", "turbulence", "loss")  # spawn_key (index, stream number, ...)
+# spawn_key (index, stream number, ...); "sitl": the seed of a flight over MAVLink
+STREAMS = ("draws", "sensors", "turbulence", "loss", "sitl")
 
 
 def _generator(seed: int, *key: int) -> np.random.Generator:

@@ -17,6 +17,7 @@ from functools import cache
 import numpy as np
 
 from mavquad.analysis.campaign.draws import draw_parameters, loss_generator, stream_seed
+from mavquad.analysis.campaign.over_mavlink import fly_pair
 from mavquad.analysis.campaign.spec import QUANTITIES, Spec
 from mavquad.analysis.experiments import Run, experiment_runs, fly_run
 from mavquad.control.config import ControllerConfig
@@ -189,6 +190,9 @@ def fly_one(spec: Spec, index: int, controller: str) -> tuple[dict, dict | None]
     row = dict.fromkeys(columns(spec)) | p
     row |= {"index": index, "seed": spec.seed, "controller": controller, "status": "ok"}
     try:
+        if spec.over_mavlink:  # its status comes from the pair's exit and summary
+            outcome, log, metrics = fly_pair(spec, index, controller, p)
+            return (row | outcome | (_metrics_row(spec, log, metrics) if metrics else {})), log
         run = build_run(spec, index, controller, p)
         log, metrics = fly_run(_vehicle(spec.vehicle), run)
     except FlightTimeout as exc:

@@ -101,6 +101,7 @@ class Spec:
     vehicle: str = "default"
     plant: str = "builtin"
     rotorpy_vehicle: str = "hummingbird"
+    over_mavlink: bool = False  # each flight a mavquad-sitl + mavquad fly pair (over_mavlink)
     horizon: int = 20
     wall_limit_s: float = 120.0
     filter: str = "default"

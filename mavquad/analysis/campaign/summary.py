@@ -132,7 +132,8 @@ def worst_flights(data: dict, spec: Spec, out_dir: Path) -> list[dict]:
                     "rmse_m": float(data["rmse_m"][k]),
                     "reason": data["reason"][k],
                     "replay": f"mavquad campaign {spec.path} --seed {spec.seed} --replay {index} "
-                    f"--out {out_dir}/replay-{index}",
+                    + ("--over-mavlink " if spec.over_mavlink else "")
+                    + f"--out {out_dir}/replay-{index}",
                 }
             )
     return worst
