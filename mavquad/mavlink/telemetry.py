@@ -102,6 +102,7 @@ class Telemetry:
         self._intervals_ms = {
             kind: deque(maxlen=INTERVALS_KEPT) for kind in ("ATTITUDE", "LOCAL_POSITION_NED")
         }
+        self.received = 0  # messages handed to `handle`, from any sender (`drain` counts them)
         self.on_text = None  # called with the text of each STATUSTEXT from the autopilot
         self.parameters: dict[str, float] = {}  # PARAM_VALUE answers, by name
         self._new_parameter = asyncio.Event()
@@ -138,6 +139,7 @@ class Telemetry:
     def handle(self, msg) -> None:
         """on_message callback: keep what matters from the autopilot, drop everything else
         (but note other systems' autopilots: a wrong --target-system is a usual mistake)."""
+        self.received += 1
         if msg.get_srcSystem() != self.system_id or msg.get_srcComponent() != AUTOPILOT_COMPONENT:
             if msg.get_srcComponent() == AUTOPILOT_COMPONENT and msg.get_type() == "HEARTBEAT":
                 self.other_systems.add(msg.get_srcSystem())
@@ -273,6 +275,26 @@ class Telemetry:
             self._at_rest_since_s = now
         self._transits_s.append(now - stamp / 1e3)
         self._new_sample.set()
+
+    async def drain(self, budget_s: float) -> None:
+        """Let the event loop handle what already waits on the link: return once one of its
+        iterations read nothing more, or after budget_s of this thread's CPU time (a flood
+        arriving faster than it is read must not hold the caller for ever; being preempted by
+        the host does not use the budget, so a backlog is read whole however loaded it is).
+
+        asyncio reads one datagram per socket per iteration, and a task woken by a sample
+        resumes before the next datagram is read, so without this a backlog (the event loop
+        held up: a plan built, a slow tick) is handled one sample per control tick, each older
+        than the tick: at 250 Hz, where a tick on an old sample costs its prediction through
+        the age, more than a period, the backlog never cleared (`mavquad.offboard.loop`)."""
+        deadline = time.thread_time() + budget_s
+        seen = self.received
+        await asyncio.sleep(0)  # this iteration's reads run after us: look one later
+        while time.thread_time() < deadline:
+            await asyncio.sleep(0)
+            if self.received == seen:
+                return
+            seen = self.received
 
     async def wait_parameters(self, names, timeout_s: float) -> dict[str, float]:
         """Those of names the vehicle has told (by timeout_s at the latest)."""

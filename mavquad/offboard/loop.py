@@ -5,15 +5,21 @@ The tick is the in-process runner's (`mavquad.sim.runner.fly`); what differs is 
 time come from.
 Real time: tick k is due at t0 + k / rate on time.monotonic(), so the loop never drifts; t0
 follows the telemetry's phase (a first-order phase lock, by a fraction of a millisecond a tick)
-so that samples arrive when ticks are due.  A tick runs the moment its sample arrives (so a
+so that samples arrive when ticks are due. A tick runs the moment its sample arrives (so a
 setpoint answers a sample one solve old, not up to a period), or a little after it was due if
-none came.  A tick that runs a period past its window's end skips the ticks it missed (the
-estimator predicts through them) and counts them as missed deadlines; so does a tick whose setpoint
-leaves after the next tick was due.  Lockstep (PROTOCOL.md): one tick per telemetry sample, at
-the vehicle's time, which the setpoint echoes.  A sample right after the vehicle's estimator
-reset (`Sample.reset`), or one that jumped farther than the guard's jump limit from our estimate,
-restarts the estimator there (its step is no motion to fuse) and, in flight, moves the plan by
-the step, so that the vehicle itself stays where it is; too many such steps trip the guard.
+none came; before it runs, the event loop reads what else already waits on the link
+(`Telemetry.drain`, for up to a period of CPU time), so that it answers the newest sample:
+asyncio reads one datagram per iteration and wakes the tick at the first sample complete, so
+after the event loop was held up the tick would answer a backlog's oldest, one per tick, and at
+250 Hz, where a tick on a sample 40 ticks old costs more than a period to predict, never catch
+up (2 of 3 flights lost to the estimate's "jumps"). A tick that runs a period past its window's
+end skips the ticks it missed (the estimator predicts through them) and counts them as missed
+deadlines; so does a tick whose setpoint leaves after the next tick was due. Lockstep
+(PROTOCOL.md): one tick per telemetry sample, at the vehicle's time, which the setpoint echoes.
+A sample right after the vehicle's estimator reset (`Sample.reset`), or one that jumped farther
+than the guard's jump limit from our estimate, restarts the estimator there (its step is no
+motion to fuse) and, in flight, moves the plan by the step, so that the vehicle itself stays
+where it is; too many such steps trip the guard.
 
 Until `start` the loop sends the output's idle command (level, no thrust), runs no controller
 and logs nothing: a controller run on the ground, against an estimate that wanders there, asked
@@ -317,12 +323,14 @@ class ControlLoop:
             # tick waits for its own, or a missed sample would hold every later tick a period
             if telemetry.sample.arrival_s < opens_s:
                 await telemetry.wait_sample(max(0.0, due + late_s - time.monotonic()))
+            await telemetry.drain(period)  # the newest sample, not the oldest of a backlog
             now = time.monotonic()
             behind = self._closing_tick(now) - k
             if behind > 0 and telemetry.stale(now):
                 # what held the event loop up (building a plan under load) held up the samples
                 # that came meanwhile: take the first in, or this tick would fly blind
                 await telemetry.wait_sample(late_s)
+                await telemetry.drain(period)
                 now = time.monotonic()
                 behind = self._closing_tick(now) - k
             if self._stopped:
