@@ -22,6 +22,7 @@ from mavquad.mavlink.signing import load_key
 from mavquad.mavlink.transports import LinkError, parse_url
 from mavquad.offboard.flight import EXIT_INTERRUPTED, FAULTS, Flight
 from mavquad.offboard.loop import warn
+from mavquad.offboard.options import FlightOptions
 from mavquad.offboard.outputs import OUTPUTS
 from mavquad.offboard.rate_check import check_rate, time_tick
 from mavquad.offboard.summary import summarize
@@ -376,7 +377,15 @@ def run_from_args(args) -> int:
                 )
             # outside the flight's event loop (which handles signals itself) a signal just ends
             signal.signal(signal.SIGTERM, _interrupt)
-            flight = Flight(args, vehicle, config, pattern, flight_dir, signing_key, restarts > 0)
+            flight = Flight(
+                FlightOptions.from_args(args),
+                vehicle,
+                config,
+                pattern,
+                flight_dir,
+                signing_key,
+                restarts > 0,
+            )
             flight.tick_cost = tick_cost
             code = asyncio.run(flight.run())
             if flight.recorder is not None and flight.recorder.rows:

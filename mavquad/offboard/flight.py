@@ -101,6 +101,7 @@ from mavquad.mavlink.telemetry import (
     Telemetry,
 )
 from mavquad.offboard.loop import FLIGHT_COLUMNS, ControlLoop, warn
+from mavquad.offboard.options import FlightOptions
 from mavquad.offboard.outputs import Autopilot, autopilot_for, make_output
 from mavquad.offboard.rate_check import TickCost
 from mavquad.offboard.recorder import CsvRecorder
@@ -220,7 +221,7 @@ class Flight:
 
     def __init__(
         self,
-        args,
+        options: FlightOptions,
         vehicle,
         config: ControllerConfig,
         pattern,
@@ -228,17 +229,17 @@ class Flight:
         signing_key: bytes | None = None,
         after_restart: bool = False,
     ):
-        self.args, self.vehicle, self.config, self.pattern = args, vehicle, config, pattern
+        self.options, self.vehicle, self.config, self.pattern = options, vehicle, config, pattern
         self.log_dir, self._signing_key = log_dir, signing_key
         self.after_restart = after_restart  # the vehicle restarted: it must have booted anew
-        self.telemetry = Telemetry(args.target_system)
+        self.telemetry = Telemetry(options.target_system)
         self.link: MavLink | None = None
         self.client: VehicleClient | None = None  # the vehicle's commands, over link
         self.loop: ControlLoop | None = None
         self.recorder: CsvRecorder | None = None
         self.tick_cost: TickCost | None = None  # the tick timed before take-off (run_from_args)
         self.autopilot: Autopilot | None = None
-        self.output_name = args.output
+        self.output_name = options.output
         self.home = np.zeros(3)
         self.mission: Sequence | None = None
         self.signals = 0
@@ -255,10 +256,10 @@ class Flight:
         self.airborne = False  # taken over in the air (no take-off)
         self.handback: list[str] = []  # the hand-back ladder's steps, as said on stderr
         self.landed_by: str | None = None  # "autopilot" or "mavquad", once it landed
-        self._fault = getattr(args, "inject_fault", None)  # (kind, flight time s) or None
+        self._fault = options.inject_fault  # (kind, flight time s) or None
         self._fault_armed = False  # the telemetry handler raises at the next message
         self._phase_override: str | None = None  # the status line's phase in the hand-back
-        quiet = getattr(args, "quiet", False)
+        quiet = options.quiet
         self.status = StatusLine(quiet=quiet)  # the live line on stderr while flying
         self.progress = Progress(quiet=quiet)  # a line now and then while waiting
         self._signalled = asyncio.Event()
@@ -268,8 +269,8 @@ class Flight:
     async def run(self) -> int:
         """Fly; returns the exit status after printing why on stderr if not 0."""
         self.link = await MavLink.open(
-            self.args.connect,
-            self.args.target_system,
+            self.options.connect,
+            self.options.target_system,
             ONBOARD_COMPONENT,
             signing_key=self._signing_key,
             refused_fails=True,  # tcp: to a closed port fails now, not after a heartbeat wait
@@ -354,7 +355,7 @@ class Flight:
         if self.emergency_stop:
             await self._emergency_disarm()
             raise EmergencyStopped
-        lost_s = self.args.heartbeat_timeout_s
+        lost_s = self.options.heartbeat_timeout_s
         if self.link is not None and time.monotonic() - self.telemetry.heartbeat_s > lost_s:
             raise LinkLost(lost_s)
 
@@ -378,7 +379,7 @@ class Flight:
 
     def _compensate(self, round_trip_s: float | None) -> None:
         """The client's TIMESYNC (once a second): hand the delay to compensate to the loop."""
-        override_ms = self.args.telemetry_delay_ms
+        override_ms = self.options.telemetry_delay_ms
         if self.loop is not None:
             measured = round_trip_s or 0.0
             self.loop.delay_s = measured if override_ms is None else override_ms / 1e3
@@ -396,11 +397,11 @@ class Flight:
 
     async def _prepare(self) -> None:
         """Find the vehicle, start its telemetry and the control loop, holding where it is."""
-        args = self.args
+        options = self.options
         heartbeat = await self._before_take_off(self._wait_heartbeat())
         if heartbeat is None:
             raise FlightError(
-                f"no heartbeat from a vehicle within {args.heartbeat_timeout_s:g} s: "
+                f"no heartbeat from a vehicle within {options.heartbeat_timeout_s:g} s: "
                 + self._heartbeat_awaited(),
                 EXIT_USAGE,
             )
@@ -421,12 +422,12 @@ class Flight:
         # in lockstep the vehicle sends ATTITUDE and LOCAL_POSITION_NED every tick (our loop runs
         # one tick per sample), whatever else it streams: mavquad-sitl's px4 profile sends
         # ODOMETRY at PX4's 30 Hz beside them
-        self.telemetry.odometry = ap.odometry and not args.lockstep
+        self.telemetry.odometry = ap.odometry and not options.lockstep
         self.telemetry.params_bytewise = ap.params_bytewise
         streams = [(mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, EXTENDED_SYS_STATE_HZ)]
         if ap.prearm_check:
             streams.append((mavlink2.MAVLINK_MSG_ID_SYS_STATUS, EXTENDED_SYS_STATE_HZ))
-        if not args.lockstep:  # in lockstep the vehicle sends its samples every tick by itself
+        if not options.lockstep:  # in lockstep the vehicle sends its samples every tick by itself
             samples = [mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED]
             streams += [(message_id, self.config.rate_hz) for message_id in samples]
         for message_id, rate_hz in streams:
@@ -436,7 +437,7 @@ class Flight:
             if result != mavlink2.MAV_RESULT_ACCEPTED:
                 name = mavlink2.mavlink_map[message_id].msgname
                 warn(f"the vehicle did not accept streaming {name}: {result_name(result)}")
-        if ap.odometry and not args.lockstep:  # PX4 streams it anyway (mavquad-sitl has none:
+        if ap.odometry and not options.lockstep:  # PX4 streams it anyway (mavquad-sitl has none:
             # unanswered here, its refusal would answer the next request instead)
             self.client.request_stream_unanswered(
                 mavlink2.MAVLINK_MSG_ID_ODOMETRY, self.config.rate_hz
@@ -471,11 +472,11 @@ class Flight:
             ),
         )
         self.mission = self._mission(first.state[5])
-        attitude_p = args.attitude_p
+        attitude_p = options.attitude_p
         if self.output_name == "attitude" and attitude_p is None:
             attitude_p = await self._before_take_off(self._read_attitude_p())
         output = make_output(
-            self.output_name, self.link, self.vehicle, args.target_system, attitude_p
+            self.output_name, self.link, self.vehicle, options.target_system, attitude_p
         )
         await self._before_take_off(self._start_at_autopilot_hover(output))
         self.recorder = CsvRecorder(self.log_dir / "flight.csv", FLIGHT_COLUMNS)
@@ -485,7 +486,7 @@ class Flight:
             self.vehicle,
             config,
             self.mission,
-            args.lockstep,
+            options.lockstep,
             self.recorder,
         )
         self.loop.airborne = self.airborne
@@ -511,7 +512,7 @@ class Flight:
     async def _wait_heartbeat(self):
         """The vehicle's first autopilot HEARTBEAT, or None after --heartbeat-timeout-s; what
         is awaited, and where, is said after HEARTBEAT_TELL_S, then now and then."""
-        timeout_s, telemetry = self.args.heartbeat_timeout_s, self.telemetry
+        timeout_s, telemetry = self.options.heartbeat_timeout_s, self.telemetry
         started = time.monotonic()
         told = False
         while (waited_s := time.monotonic() - started) < timeout_s:
@@ -524,17 +525,17 @@ class Flight:
                 warn(f"waiting for {self._heartbeat_awaited()}")
                 told = True
             else:
-                awaited = f"a HEARTBEAT from system {self.args.target_system}"
+                awaited = f"a HEARTBEAT from system {self.options.target_system}"
                 self.progress(awaited, time.monotonic() - started, timeout_s)
         return None
 
     def _heartbeat_awaited(self) -> str:
         """What the heartbeat wait waits for, where, and the hint for the usual mistakes: the
         udpin/udpout direction, the port, the system id."""
-        args, link = self.args, self.link
-        system = args.target_system
-        text = f"a HEARTBEAT from system {system} (its autopilot, component 1) on {args.connect}"
-        kind, _, rest = args.connect.partition(":")
+        options, link = self.options, self.link
+        system = options.target_system
+        text = f"a HEARTBEAT from system {system} (its autopilot, component 1) on {options.connect}"
+        kind, _, rest = options.connect.partition(":")
         port = rest.rpartition(":")[2]
         if self.telemetry.other_systems:
             heard = ", ".join(str(s) for s in sorted(self.telemetry.other_systems))
@@ -564,16 +565,16 @@ class Flight:
             here = self.telemetry.sample.state[:3].copy()
         self._mission_from = (heading_rad, here)  # to plan the same mission again
         pattern = self.pattern
-        if self.args.pattern_frame == "heading":
+        if self.options.pattern_frame == "heading":
             pattern = turned_pattern(pattern, heading_rad)
         if not self.airborne:
-            planned = mission(pattern, self.home, heading_rad, self.args.takeoff_altitude_m)
-            if self.args.end == "land":
+            planned = mission(pattern, self.home, heading_rad, self.options.takeoff_altitude_m)
+            if self.options.end == "land":
                 return planned
             return Sequence(self.home, list(planned.segments[:-1]), heading_rad)
         hold = Segment(SmoothMove(here, here, TAKEOVER_S), TAKEOVER_S, name="takeover")
         segments = [hold, *pattern]
-        if self.args.end == "land":
+        if self.options.end == "land":
             flown = Sequence(here, segments)
             segments.append(landing_segment(flown.end_ned, self.home[2]))
         return Sequence(here, segments, heading_rad)
@@ -619,7 +620,7 @@ class Flight:
             self.states.enter(on_ground)
             return
         self.states.enter(State.AIRBORNE_UNDER_AUTOPILOT)
-        if self.args.takeover == "refuse":
+        if self.options.takeover == "refuse":
             self.states.enter(State.DONE, "--takeover refuse")
             raise FlightError(
                 f"the vehicle is airborne ({altitude_m:.1f} m over home, in {mode}): "
@@ -718,7 +719,7 @@ class Flight:
         if int(value) & bits == bits:
             return
         wanted = int(value) | bits
-        if not self.args.set_guid_options:
+        if not self.options.set_guid_options:
             raise FlightError(
                 f"{name} is {int(value)}: {self.autopilot.mode_name} needs bits {bits} set "
                 f"({name} {wanted}); set it, or pass --set-guid-options to let mavquad do it",
@@ -781,7 +782,7 @@ class Flight:
         ticks = math.ceil(PRESTREAM_S * self.config.rate_hz)
         since = time.monotonic(), self.telemetry.sample.seq
         await self._before_take_off(self._until(lambda: self.loop.sent >= ticks))
-        if not self.args.lockstep:  # in lockstep the loop's rate is the vehicle's
+        if not self.options.lockstep:  # in lockstep the loop's rate is the vehicle's
             self._check_rate(since)
         elif self.loop.vehicle_skipped_ticks > self.loop.sent / 2:
             raise FlightError(
@@ -864,7 +865,7 @@ class Flight:
     async def _fly(self) -> int:
         """Fly the plan until touchdown (or a signal's landing), then disarm."""
         loop, telemetry = self.loop, self.telemetry
-        lost_s = self.args.heartbeat_timeout_s
+        lost_s = self.options.heartbeat_timeout_s
         landing_now = False
         seen_in_mode = False  # a HEARTBEAT showed the vehicle armed in our mode
         confirmed_s = -math.inf  # when the latest such HEARTBEAT arrived
@@ -883,7 +884,7 @@ class Flight:
                 loop.replan(Sequence(here, [landing], heading))
                 landing_now = True
                 self.states.enter(State.LANDING, "signal")
-            if self.args.end == "hold" and not landing_now and self._pattern_done():
+            if self.options.end == "hold" and not landing_now and self._pattern_done():
                 return await self._end_in_hold()
             if time.monotonic() - telemetry.sample.arrival_s > lost_s:
                 raise FlightError(f"no telemetry for {lost_s:g} s: the vehicle is lost")
@@ -993,14 +994,14 @@ class Flight:
         learned = replace(
             self.vehicle, motor_speed_max_radps=self.vehicle.motor_speed_max_radps / scale**0.5
         )
-        args = self.args
+        options = self.options
         try:
             check_flyable(
-                args.trajectory,
+                options.trajectory,
                 self.pattern,
                 learned,
                 self.config.plan_limits,
-                args.takeoff_altitude_m,
+                options.takeoff_altitude_m,
                 self.config.yaw_return_s,
             )
             return
@@ -1008,11 +1009,11 @@ class Flight:
             beyond = exc
         try:
             self.pattern = pattern_segments(
-                args.trajectory,
+                options.trajectory,
                 learned,
                 self.config.plan_limits,
-                args.duration,
-                args.takeoff_altitude_m,
+                options.duration,
+                options.takeoff_altitude_m,
                 self.config.yaw_return_s,
             )
         except PlanError:
@@ -1025,7 +1026,7 @@ class Flight:
         self.mission = self._mission(*self._mission_from)
         self.loop.reshape(self.mission)
         warn(
-            f"with the hover thrust learned ({scale:.2f} x the file's) the {args.trajectory} "
+            f"with the hover thrust learned ({scale:.2f} x the file's) the {options.trajectory} "
             "did not fit the thrust left: shaped again to it"
         )
 

@@ -30,18 +30,18 @@ def _settings(config) -> dict:
 
 def summarize(flight, log_dir: Path) -> str:
     """Write metrics.json and summary.json of a flown flight; return a few lines about it."""
-    loop, args = flight.loop, flight.args
+    loop, options = flight.loop, flight.options
     log = read_csv(log_dir / "flight.csv")
     metrics = report(log_dir, {"flight": log})["flight"]
     stats = loop.stats
     wall_s = (stats.ended_s or time.monotonic()) - stats.started_s
     flown_s = float(log["t"][-1]) + loop.period_s
     summary = {
-        "trajectory": args.trajectory,
-        "controller": args.controller,
+        "trajectory": options.trajectory,
+        "controller": options.controller,
         "output": flight.output_name,
         "autopilot": flight.autopilot.name,
-        "lockstep": args.lockstep,
+        "lockstep": options.lockstep,
         "rate_hz": loop.config.rate_hz,
         "controller_settings": _settings(loop.config),
         # the tick timed before take-off (`mavquad.offboard.rate_check`; None in lockstep)
@@ -65,16 +65,16 @@ def summarize(flight, log_dir: Path) -> str:
         "outcome_reason": flight.outcome_reason,
         "ended_at_s": flight.ended_at_s,  # flight time of the interruption, trip or error
         "started": "in the air" if flight.airborne else "on the ground",
-        "end": args.end,  # land or hold, as asked
+        "end": options.end,  # land or hold, as asked
         "landed_by": flight.landed_by,  # autopilot, mavquad, or None (still flying, or not)
         "handback": flight.handback,  # the hand-back ladder's steps
         "states": flight.states.transitions,  # (s since start, state) per transition
         "phases": _phases(flight.mission, flight.ended_at_s),
     }
     lines = [
-        f"flew {args.trajectory} with {args.controller} over {flight.output_name} "
+        f"flew {options.trajectory} with {options.controller} over {flight.output_name} "
         f"({flight.autopilot.name}, {loop.config.rate_hz:g} Hz"
-        f"{', lockstep' if args.lockstep else ''}): {flown_s:.1f} s in {wall_s:.1f} s, "
+        f"{', lockstep' if options.lockstep else ''}): {flown_s:.1f} s in {wall_s:.1f} s, "
         f"{stats.ticks} ticks, {stats.missed_deadlines} missed deadlines "
         f"({100 * summary['deadline_share']:.1f} % on time), tick late p99 "
         f"{_fmt(summary['tick_late_ms']['p99'], 'ms')}",
@@ -91,7 +91,7 @@ def summarize(flight, log_dir: Path) -> str:
     summary["pattern"] = _pattern_metrics(log, summary["phases"].get("pattern"))
     pattern = summary["pattern"]
     lines.append(
-        f"{args.trajectory} alone (take-off and landing left out): RMSE "
+        f"{options.trajectory} alone (take-off and landing left out): RMSE "
         f"{_fmt_mm(pattern['rmse_m'])}, max error {_fmt_mm(pattern['max_error_m'])}"
     )
     if "step" in [segment.name for segment in flight.mission.segments]:
@@ -124,7 +124,7 @@ def summarize(flight, log_dir: Path) -> str:
 def _delay_summary(flight) -> dict:
     """The measured link delay and the one compensated (ms, ticks), and where it came from."""
     round_trip_s, loop = flight.telemetry.round_trip_s, flight.loop
-    if flight.args.telemetry_delay_ms is not None:
+    if flight.options.telemetry_delay_ms is not None:
         source = "override"
     else:
         source = "timesync" if round_trip_s is not None else "none"
