@@ -148,6 +148,7 @@ def test_two_local_workers_give_the_serial_rows(serial, tiny, tmp_path):
     lines = []
     run_campaign(tiny, tmp_path, workers=2, say=lines.append)
     assert any("2 worker(s)" in line for line in lines)
+    assert any(line.startswith("campaign: dashboard http://") for line in lines)  # bokeh's
     assert _rows(tmp_path, tiny) == serial
 
 
