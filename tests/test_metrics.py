@@ -239,3 +239,16 @@ def test_all_outputs_are_plain_python():
     assert_plain_json(m)
     json.dumps(m)
     assert type(steady_state_error_m(log, 1.0)) is float
+
+
+def test_full_thrust_ticks_count_commands_at_the_limit_clipped_or_planned():
+    """A plan that asks a rotor for exactly its full thrust is not clipped (saturated = 0) but
+    is at its limit: the two counts differ, as the MPC's raw step shows (0 clipped, 31 at it)."""
+    n = 5
+    shares = {f"m{i}": np.full(n, 0.5) for i in range(1, 5)}
+    shares["m1"] = np.array([0.5, 1.0, 0.9995, 0.2, 0.998])
+    shares["m3"] = np.array([0.5, 0.5, 0.5, 1.0, 0.5])
+    log = make_log(n, saturated=np.array([0, 1, 0, 0, 0]), **shares)
+    m = flight_metrics(log)
+    assert m["full_thrust_ticks"] == 3 and m["motor_saturation_ticks"] == 1
+    assert flight_metrics(make_log(n))["full_thrust_ticks"] is None  # no rotor columns

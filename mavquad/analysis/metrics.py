@@ -123,6 +123,18 @@ def _tick_count(log: Log, name: str) -> int | None:
     return int(np.count_nonzero(np.asarray(log[name]))) if name in log else None
 
 
+FULL_THRUST_SHARE = 0.999  # a rotor command this close to its maximum is at its limit
+
+
+def _full_thrust_ticks(log: Log) -> int | None:
+    """Ticks on which some rotor was commanded at its full thrust (m1..m4 shares); a plan on
+    the limit counts, as a command clipped to it does."""
+    if not all(f"m{i}" in log for i in range(1, 5)):
+        return None
+    shares = np.column_stack([np.asarray(log[f"m{i}"]) for i in range(1, 5)])
+    return int(np.count_nonzero(np.any(shares >= FULL_THRUST_SHARE, axis=1)))
+
+
 def percentile_stats(values, percentiles=(50, 99)) -> dict:
     """{"p50": …, "p99": …, "max": …} of the finite values (None for each if there are none)."""
     values = np.asarray(values, dtype=float)
@@ -193,7 +205,8 @@ def flight_metrics(
         "max_tilt_deg": max_tilt,
         "tilt_limit_deg": _opt_float(vehicle_tilt_limit_deg),
         "tilt_limit_exceeded": _tilt_exceeded(max_tilt, vehicle_tilt_limit_deg),
-        "motor_saturation_ticks": _tick_count(log, "saturated"),
+        "motor_saturation_ticks": _tick_count(log, "saturated"),  # commands the mixer clipped
+        "full_thrust_ticks": _full_thrust_ticks(log),  # commanded at full thrust, clipped or not
         "fallback_ticks": _tick_count(log, "fallback"),
         "solve_ms": _solve_stats(log),
         "control_energy": _control_energy(log),

@@ -89,8 +89,14 @@ def table_iii(results: dict) -> str:
         + " |"
     )
     lines.append(
-        "| Handling constraints | raw step: ticks with a rotor at its limit | "
+        "| Handling constraints | raw step: ticks a rotor command was clipped by the mixer | "
         + " | ".join(str(r.get("motor_saturation_ticks", "n/a")) for r in raw)
+        + " |"
+    )
+    lines.append(
+        "| Handling constraints | raw step: ticks a rotor was commanded at full thrust "
+        "(a plan on the limit counts) | "
+        + " | ".join(str(r.get("full_thrust_ticks", "n/a")) for r in raw)
         + " |"
     )
     lines.append(
