@@ -2,6 +2,7 @@
 
     python tools/bench_campaign.py --json            # JSON on stdout
     python tools/bench_campaign.py --json --draws 24  # more draws for the throughput figure
+    python tools/bench_campaign.py --markdown [--from-json FILE]   # the table of docs/CAMPAIGNS.md
 
 Throughput: the same draws of a hover in random wind (the paper-robustness spec, its flights cut
 to --duration-s) flown by MPC and LQR, first one after another in this process, then on a
@@ -84,12 +85,55 @@ def flight_cost(spec) -> dict:
     }
 
 
+def markdown(result: dict) -> str:
+    """The table of one run."""
+    rate, cost = result["throughput"], result["cost_wall_s"]
+    horizons, durations = cost["mpc_by_horizon_4s_flight"], cost["by_duration_s_horizon_20"]
+
+    def seconds(values) -> str:
+        return " / ".join(f"{v:.2f}" for v in values) + " s"
+
+    rows = [
+        ("serially, in process", f"{rate['serial_flights_per_s']:.2f} flights/s"),
+        ("2 local workers", f"{rate['workers_2_flights_per_s']:.2f} flights/s"),
+        ("ratio (goal >= 1.8 on an idle machine)", f"{rate['ratio']:.2f}"),
+        ("LocalCluster start and first flight per worker", f"{rate['cluster_startup_s']:.1f} s"),
+        (
+            f"one 4 s MPC flight, horizon {' / '.join(str(h) for h in horizons)}",
+            seconds(horizons.values()),
+        ),
+        *(
+            (
+                f"one flight of {' / '.join(f'{float(d):g}' for d in durations)} s, {c.upper()}",
+                seconds(by[c] for by in durations.values()),
+            )
+            for c in ("mpc", "lqr")
+        ),
+        ("same RMSE serially and on the workers", str(rate["same_rmse_serial_and_parallel"])),
+    ]
+    before, after = result["load_average_before"][0], result["load_average_after"][0]
+    lines = [
+        f"({rate['draws']} draws of {rate['flight_s']:g} s, {rate['flights']} flights; load "
+        f"average {before:.1f} before, {after:.1f} after, on {result['cpus']} cores)",
+        "",
+        "| measure | value |",
+        "|---|---|",
+        *(f"| {measure} | {value} |" for measure, value in rows),
+    ]
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--json", action="store_true", help="print JSON (the only output)")
+    parser.add_argument("--json", action="store_true", help="print JSON")
+    parser.add_argument("--markdown", action="store_true", help="print the table")
+    parser.add_argument("--from-json", help="the table of a --json run; run nothing")
     parser.add_argument("--draws", type=int, default=12, help="draws for the throughput figure")
     parser.add_argument("--duration-s", type=float, default=2.0, help="flight length, s")
     args = parser.parse_args()
+    if args.from_json:
+        print(markdown(json.loads(Path(args.from_json).read_text())))
+        return
     spec = replace(load_spec(SPEC), duration_s=args.duration_s, rmse_after_s=0.0)
     load_before = os.getloadavg()
     result = {
@@ -99,7 +143,7 @@ def main() -> None:
         "cost_wall_s": flight_cost(spec),
         "load_average_after": os.getloadavg(),
     }
-    print(json.dumps(result, indent=2))
+    print(markdown(result) if args.markdown and not args.json else json.dumps(result, indent=2))
 
 
 if __name__ == "__main__":

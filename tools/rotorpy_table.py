@@ -2,6 +2,7 @@
 
     python tools/rotorpy_table.py [--markdown] [--out out/rotorpy_table]
         [--plant builtin:default --plant rotorpy:px4_sihsim_quadx ...] [--controller mpc ...]
+    python tools/rotorpy_table.py --from-json out/rotorpy_table/table.json   # its table again
 
 For each plant (`builtin:VEHICLE_FILE` or `rotorpy:ROTORPY_VEHICLE`, flown with the vehicle file
 derived from it) and controller, starts `mavquad-sitl --lockstep` and `mavquad fly --lockstep`
@@ -74,13 +75,16 @@ def plant_flags(plant: str) -> tuple[str, list[str]]:
 def lockstep_held(sitl_log: str) -> bool:
     """Whether the SITL locked to the controller and never ran free after that.
 
-    Before the controller's first echo the SITL runs in real time (the protocol); on a loaded
-    machine a controller slow to answer makes it run free again, and that flight is not the
-    deterministic one the table stands for.
+    Before the controller's first echo the SITL may run in real time (the protocol: until a
+    controller's heartbeat comes); on a loaded machine a controller slow to answer makes it run
+    free again, and that flight is not the deterministic one the table stands for.
     """
     lines = sitl_log.splitlines()
-    locked = [i for i, line in enumerate(lines) if LOCKED in line]
-    return bool(locked) and not any(FREE_RUN in line for line in lines[locked[0] :])
+    free = [i for i, line in enumerate(lines) if FREE_RUN in line]
+    if not free:  # the controller answered before time ever ran free: locked from the start
+        return True
+    locked = [i for i, line in enumerate(lines) if LOCKED in line and i > free[0]]
+    return bool(locked) and not any(i > locked[0] for i in free)
 
 
 def fly(out: Path, plant: str, controller: str, scenario: str) -> dict:
@@ -221,7 +225,11 @@ def main() -> int:
     )
     parser.add_argument("--controller", action="append", choices=CONTROLLERS)
     parser.add_argument("--markdown", action="store_true", help="print a markdown table")
+    parser.add_argument("--from-json", help="the table of a saved OUT/table.json; fly nothing")
     args = parser.parse_args()
+    if args.from_json:
+        print(markdown(json.loads(Path(args.from_json).read_text())))
+        return 0
     plants = args.plant or list(PLANTS)
     controllers = args.controller or ["mpc", "lqr"]
     try:
