@@ -21,7 +21,7 @@ def _closed_udp_port() -> int:
 
 @pytest.mark.parametrize("controller", ["mpc", "lqr"])
 def test_a_rate_the_tick_cannot_fit_is_refused_before_any_link(tmp_path, controller):
-    """5 kHz leaves a tick 0.2 ms, 0.06 ms of it the tick's: no Python tick fits (the LQR's
+    """5 kHz leaves a tick 0.2 ms, 0.1 ms of it the tick's: no Python tick fits (the LQR's
     takes ~0.5 ms, the MPC's ~1 ms here).  Without the check the flight would wait for a
     heartbeat that never comes, and say so instead."""
     log_dir = tmp_path / "log"

@@ -28,11 +28,13 @@ from mavquad.sim.runner import fly
 
 WARMUP_TICKS = 20  # of hover before the step; not counted
 TIMED_TICKS = 300
-# The tick's share of the period the loop leaves it: the rest is the MAVLink receive, send and
-# log (0.2-0.5 ms a tick), the phase lock's wait and the host.  Measured (tools/bench_loop.py,
-# the README's loop table): the tick's CPU p99 ~1.6 ms flew 100 Hz on time in 99.98 % of ticks
-# (16 % of its period) and missed 1.6 % of the 250 Hz deadlines (40 %).
-TICK_SHARE_MAX = 0.3
+# The tick's share of the period: the rest is the MAVLink receive, send and log (0.2-0.3 ms a
+# tick), the phase lock's wait and the host.  Measured (tools/bench_loop.py, the README's loop
+# table): a tick whose CPU p99 took 5-20 % of the period flew every rate to 300 Hz; the misses
+# there are the host's, which no share of the tick's own time predicts (one tight enough to
+# refuse 150 Hz, 6 %, would refuse 100 Hz under the load of two test workers).  Half the
+# period is what the tick may take and still leave the loop its own half.
+TICK_SHARE_MAX = 0.5
 FALLBACK_SHARE_MAX = 0.01  # of the timed ticks, solves past the time limit a rate may cost
 
 
