@@ -26,12 +26,12 @@ demo: $(BIN)/.installed-run
 experiments: $(BIN)/.installed-run
 	$(BIN)/mavquad experiment all --out $(OUT)
 
-# The rest of the tests run two at a time (pytest-xdist: 7.4 min instead of 14.9 here), but for
-# those marked `alone`, which load both cores themselves and run after, one by one, each
-# module in a pytest of its own, the SITL's flood test first: run in one process after the
-# campaign's tests, or after the helix flood and RotorPy's lockstep flight, it missed its rates
-# (the flood's 10 000/s, 70 % of TIMESYNC answered: 12, 18 and 20 of 30) in four fresh-clone
-# runs; first, in a process of its own, it passed. Each module
+# The tests marked `alone`, which load both cores themselves, run first, one by one, each
+# module in a pytest of its own, the SITL's flood test first: run after the campaign's tests,
+# after the helix flood and RotorPy's lockstep flight, or right after the two-worker suite
+# below, it missed its rates (the flood's 10 000/s, 70 % of TIMESYNC answered: 12, 18 and 20
+# of 30; quiet, 26 of 30) in five fresh-clone runs. The rest of the tests run two at a time
+# (pytest-xdist: 7.4 min instead of 14.9 here). Each module
 # runs on one worker (loadfile), so its module fixtures (test_heading's flights) are built once.
 # The autopilot SITL tests (pytest -m autopilot) run after the rest, on a quiet machine: they fly
 # in real time against SITLs that run in real time, and flown beside the rest on two cores they
@@ -46,10 +46,10 @@ ALONE_MODULES := sitl_hardening flood rotorpy campaign
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not autopilot and not alone"; rest=$$?; \
-	for module in $(ALONE_MODULES); do \
+	rest=0; for module in $(ALONE_MODULES); do \
 	  $(BIN)/python -m pytest -q -m "alone and not autopilot" tests/test_$$module.py || rest=1; \
 	done; \
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not autopilot and not alone" || rest=1; \
 	rm -f .pytest-*.log; pids=""; for lane in $(AUTOPILOT_LANES); do \
 	  ( failed=0; for module in $$(echo $$lane | tr , ' '); do \
 	      $(BIN)/python -m pytest -q -m autopilot tests/test_$$module.py \

@@ -217,6 +217,54 @@ def heartbeat(client, condition=lambda m: True, timeout: float = 5.0):
     return autopilots.heartbeat(client, PX4, condition, timeout)
 
 
+AUTO_LOITER = autopilots.PX4_AUTO_LOITER
+MAX_DROP_M = 0.3  # issue 14's bound on the altitude lost in a take-over
+
+
+# First of the module's flights, on a PX4 that has not flown yet: PX4's own take-off after the
+# killed-controller test's failsafe landing never left the ground in 3 of 5 CI runs (armed in
+# AUTO.TAKEOFF for 40 s); the take-offs mavquad flies itself are fine after a landing
+@pytest.mark.autopilot
+@pytest.mark.slow
+@flies_px4
+def test_hovering_after_its_own_take_off_refused_then_taken_over(sitl, tmp_path):
+    """AUTO.TAKEOFF, then AUTO.LOITER at 2.5 m: --takeover refuse leaves it so (exit 1); then
+    mavquad takes it over (no take-off), flies the helix from there, hands it back to
+    AUTO.LOITER, still flying (exit 0); the altitude never drops more than MAX_DROP_M."""
+    height_m = autopilots.take_off_own(sitl)
+    assert height_m > 2.0
+    code, _, err = autopilots.finish(
+        autopilots.fly(sitl, tmp_path / "refused", "--takeover", "refuse"), FLIGHT_TIMEOUT_S
+    )
+    assert code == 1, err
+    assert "--takeover refuse leaves it to the autopilot as it is" in err
+    refused = autopilots.tlog_altitudes_m(tmp_path / "refused" / "flight.tlog", PX4)
+    assert max(abs(a - height_m) for a in refused) < 0.2
+    log_dir = tmp_path / "taken"
+    helix = ("--trajectory", "helix", "--duration", "8")
+    code, out, err = autopilots.finish(
+        autopilots.fly(sitl, log_dir, *helix, "--end", "hold"), FLIGHT_TIMEOUT_S
+    )
+    assert code == 0, err
+    altitudes = autopilots.tlog_altitudes_m(log_dir / "flight.tlog", PX4)
+    drop_m = max(0.0, altitudes[0] - min(altitudes))
+    summary = json.loads((log_dir / "summary.json").read_text())
+    print(f"PX4 take-over: drop {drop_m * 1e3:.0f} mm, helix {summary['pattern']}")
+    assert drop_m <= MAX_DROP_M
+    assert summary["started"] == "in the air" and "takeoff" not in summary["phases"]
+    assert summary["pattern"]["rmse_m"] < 0.25
+    assert "handed back: AUTO.LOITER, still flying" in err
+    client = autopilots.observe(sitl)
+    try:
+        beat = heartbeat(client)
+        assert beat.base_mode & _ARMED and beat.custom_mode == AUTO_LOITER
+        land = client.command(mavlink2.MAV_CMD_DO_SET_MODE, 1, 4, 6, target_system=PX4.system_id)
+        assert land.result == mavlink2.MAV_RESULT_ACCEPTED
+        heartbeat(client, lambda m: not m.base_mode & _ARMED, timeout=40.0)
+    finally:
+        client.close()
+
+
 @pytest.mark.autopilot
 @pytest.mark.slow
 @flies_px4
@@ -256,50 +304,5 @@ def test_killed_controller_fails_safe_and_lands(sitl, tmp_path):
         heartbeat(client, lambda m: not m.base_mode & _ARMED, timeout=25.0)
         position = client.wait("LOCAL_POSITION_NED", timeout=2.0)
         assert abs(position.z) < 0.3  # down on the ground, not lost
-    finally:
-        client.close()
-
-
-AUTO_LOITER = autopilots.PX4_AUTO_LOITER
-MAX_DROP_M = 0.3  # issue 14's bound on the altitude lost in a take-over
-
-
-@pytest.mark.autopilot
-@pytest.mark.slow
-@flies_px4
-def test_hovering_after_its_own_take_off_refused_then_taken_over(sitl, tmp_path):
-    """AUTO.TAKEOFF, then AUTO.LOITER at 2.5 m: --takeover refuse leaves it so (exit 1); then
-    mavquad takes it over (no take-off), flies the helix from there, hands it back to
-    AUTO.LOITER, still flying (exit 0); the altitude never drops more than MAX_DROP_M."""
-    height_m = autopilots.take_off_own(sitl)
-    assert height_m > 2.0
-    code, _, err = autopilots.finish(
-        autopilots.fly(sitl, tmp_path / "refused", "--takeover", "refuse"), FLIGHT_TIMEOUT_S
-    )
-    assert code == 1, err
-    assert "--takeover refuse leaves it to the autopilot as it is" in err
-    refused = autopilots.tlog_altitudes_m(tmp_path / "refused" / "flight.tlog", PX4)
-    assert max(abs(a - height_m) for a in refused) < 0.2
-    log_dir = tmp_path / "taken"
-    helix = ("--trajectory", "helix", "--duration", "8")
-    code, out, err = autopilots.finish(
-        autopilots.fly(sitl, log_dir, *helix, "--end", "hold"), FLIGHT_TIMEOUT_S
-    )
-    assert code == 0, err
-    altitudes = autopilots.tlog_altitudes_m(log_dir / "flight.tlog", PX4)
-    drop_m = max(0.0, altitudes[0] - min(altitudes))
-    summary = json.loads((log_dir / "summary.json").read_text())
-    print(f"PX4 take-over: drop {drop_m * 1e3:.0f} mm, helix {summary['pattern']}")
-    assert drop_m <= MAX_DROP_M
-    assert summary["started"] == "in the air" and "takeoff" not in summary["phases"]
-    assert summary["pattern"]["rmse_m"] < 0.25
-    assert "handed back: AUTO.LOITER, still flying" in err
-    client = autopilots.observe(sitl)
-    try:
-        beat = heartbeat(client)
-        assert beat.base_mode & _ARMED and beat.custom_mode == AUTO_LOITER
-        land = client.command(mavlink2.MAV_CMD_DO_SET_MODE, 1, 4, 6, target_system=PX4.system_id)
-        assert land.result == mavlink2.MAV_RESULT_ACCEPTED
-        heartbeat(client, lambda m: not m.base_mode & _ARMED, timeout=40.0)
     finally:
         client.close()

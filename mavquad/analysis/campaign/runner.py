@@ -14,6 +14,7 @@ import os
 import sys
 import time
 import traceback
+import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import asdict
 from functools import partial
@@ -97,7 +98,9 @@ class _Writer:
         self.folder.mkdir(exist_ok=True)
         self.schema = schema(spec)
         self.rows: list[dict] = []
-        self.stamp = time.strftime("%Y%m%dT%H%M%S")
+        # a name no earlier run wrote: a --resume in the same second and process (its pid)
+        # would otherwise replace the first run's part 0 with its own
+        self.stamp = f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:8]}"
         self.parts = 0
         self.flushed = time.monotonic()
 
