@@ -219,8 +219,10 @@ def kill_once_hovering(sitl: AutopilotSitl, log_dir: Path, timeout_s: float) -> 
 ARDUPILOT_GUIDED, ARDUPILOT_LOITER, ARDUPILOT_LAND = 4, 5, 9  # Copter custom modes
 PX4_AUTO_TAKEOFF, PX4_AUTO_LOITER = 4 << 16 | 2 << 24, 4 << 16 | 3 << 24  # HEARTBEAT custom_mode
 PX4_AUTO_LAND = (4, 6)  # DO_SET_MODE main, sub mode
-OWN_TAKEOFF_HEIGHT_M = 3.0  # ArduPilot's NAV_TAKEOFF; PX4 climbs to MIS_TAKEOFF_ALT (2.5 m)
+OWN_TAKEOFF_HEIGHT_M = 3.0  # ArduPilot's NAV_TAKEOFF
+PX4_TAKEOFF_HEIGHT_M = 2.5  # PX4's NAV_TAKEOFF, over the ground it stands on (MIS_TAKEOFF_ALT's)
 _ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+FORCE_DISARM = 21196  # COMPONENT_ARM_DISARM param2: disarm even in the air or mid take-off
 
 
 def heartbeat(client: Client, kind: Kind, condition=lambda m: True, timeout: float = 5.0):
@@ -240,12 +242,34 @@ def take_off_own(sitl: AutopilotSitl) -> float:
     pre-arm checks pass; the altitude (m) it hovers at."""
     client = observe(sitl)
     try:
-        if sitl.kind.name == "ardupilot":
-            _take_off_guided(client, sitl.kind)
-        else:
-            _take_off_auto(client, sitl.kind)
+        try:
+            if sitl.kind.name == "ardupilot":
+                _take_off_guided(client, sitl.kind)
+            else:
+                _take_off_auto(client, sitl.kind)
+        except AssertionError:  # left armed on the ground, it would fail the tests after too
+            with contextlib.suppress(AssertionError):
+                client.command(
+                    mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
+                    0,
+                    FORCE_DISARM,
+                    target_system=sitl.kind.system_id,
+                )
+            raise
         settled = client.collect(2.0)  # its climb ends in a hover
         return -[m for m in settled if m.get_type() == "LOCAL_POSITION_NED"][-1].z
+    finally:
+        client.close()
+
+
+def altitude_now_m(sitl: AutopilotSitl) -> float:
+    """The altitude (m) of the autopilot's next LOCAL_POSITION_NED."""
+    client = observe(sitl)
+    try:
+        position = client.wait(
+            "LOCAL_POSITION_NED", lambda m: m.get_srcSystem() == sitl.kind.system_id, timeout=5.0
+        )
+        return -position.z
     finally:
         client.close()
 
@@ -277,13 +301,17 @@ def _take_off_auto(client: Client, kind: Kind) -> None:
         if arm.result != mavlink2.MAV_RESULT_ACCEPTED:
             client.collect(2.0)  # its pre-arm checks are not through yet
             continue
-        # and the take-off itself (what MAVSDK's takeoff sends; NaN: MIS_TAKEOFF_ALT): with the
-        # mode alone PX4 never took off in 150 s in two CI runs, after the failsafe landing of
-        # the test before (last seen in AUTO.TAKEOFF)
+        # and the take-off itself, to an altitude given (AMSL): with the mode alone, or with a
+        # NaN altitude (MIS_TAKEOFF_ALT, what MAVSDK sends), PX4 sat armed in AUTO.TAKEOFF on
+        # the ground for 40 s in 3 of 5 CI runs, MAV_LANDED_STATE_TAKEOFF, 0.01 m up
+        ground = client.wait("GLOBAL_POSITION_INT", timeout=5.0)
+        target_amsl_m = ground.alt / 1e3 + PX4_TAKEOFF_HEIGHT_M
         nan = float("nan")
         with contextlib.suppress(AssertionError):  # unanswered: the heartbeat says the rest
             client.command(
-                mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, nan, target_system=system
+                mavlink2.MAV_CMD_NAV_TAKEOFF,
+                *(0, 0, 0, nan, nan, nan, target_amsl_m),
+                target_system=system,
             )
         # PX4 disarms itself on the ground if it did not take off: then try again
         beat = heartbeat(

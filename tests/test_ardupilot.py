@@ -128,7 +128,9 @@ def test_hovering_after_its_own_take_off_refused_then_taken_over(sitl, tmp_path)
     )
     assert code == 1, err
     assert "--takeover refuse leaves it to the autopilot as it is" in err
+    # what the refused flight saw (it may refuse before the first position) and the hover after
     refused_altitudes = autopilots.tlog_altitudes_m(tmp_path / "refused" / "flight.tlog", ARDUPILOT)
+    refused_altitudes.append(autopilots.altitude_now_m(sitl))
     assert max(abs(a - height_m) for a in refused_altitudes) < 0.2
     log_dir = tmp_path / "taken"
     helix = ("--trajectory", "helix", "--duration", "8")

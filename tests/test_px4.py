@@ -238,7 +238,9 @@ def test_hovering_after_its_own_take_off_refused_then_taken_over(sitl, tmp_path)
     )
     assert code == 1, err
     assert "--takeover refuse leaves it to the autopilot as it is" in err
+    # what the refused flight saw (it may refuse before the first position) and the hover after
     refused = autopilots.tlog_altitudes_m(tmp_path / "refused" / "flight.tlog", PX4)
+    refused.append(autopilots.altitude_now_m(sitl))
     assert max(abs(a - height_m) for a in refused) < 0.2
     log_dir = tmp_path / "taken"
     helix = ("--trajectory", "helix", "--duration", "8")
