@@ -217,13 +217,36 @@ def heartbeat(client, condition=lambda m: True, timeout: float = 5.0):
     return autopilots.heartbeat(client, PX4, condition, timeout)
 
 
+@pytest.mark.autopilot
+@pytest.mark.slow
+@flies_px4
+def test_demo_flight_lands_itself(sitl, tmp_path):
+    proc = autopilots.fly(sitl, tmp_path, "--trajectory", "demo")
+    code, out, err = autopilots.finish(proc, FLIGHT_TIMEOUT_S)
+    assert code == 0, err
+    assert "mavquad: landing: AUTO.LAND: MAV_RESULT_ACCEPTED" in err.splitlines()
+    assert "mavquad: the autopilot landed and disarmed the vehicle" in err.splitlines()
+    assert "refused" not in err
+    flight = autopilots.metrics(tmp_path)["flight"]
+    assert flight["rmse_m"] < 0.22, out  # measured 0.074 m (take-off, step, helix; rates)
+    log = np.genfromtxt(tmp_path / "flight.csv", delimiter=",", names=True)
+    assert log["z"].min() < -1.5  # the helix climbs from the 1 m take-off
+    # armed only once EKF2 had settled after its reset on the ground (its GPS one, here always)
+    assert reset_to_arming_s(tmp_path / "flight.tlog") >= RESET_SETTLE_S
+    client = autopilots.observe(sitl)
+    try:
+        assert not heartbeat(client).base_mode & _ARMED
+    finally:
+        client.close()
+
+
 AUTO_LOITER = autopilots.PX4_AUTO_LOITER
 MAX_DROP_M = 0.3  # issue 14's bound on the altitude lost in a take-over
 
 
-# First of the module's flights, on a PX4 that has not flown yet: PX4's own take-off after the
-# killed-controller test's failsafe landing never left the ground in 3 of 5 CI runs (armed in
-# AUTO.TAKEOFF for 40 s); the take-offs mavquad flies itself are fine after a landing
+# After the demo (which needs a PX4 fresh from its boot, for the EKF2 reset it checks) and
+# before the killed-controller test: PX4's own take-off after that test's failsafe landing sat
+# armed in AUTO.TAKEOFF on the ground for 40 s in CI runs (with a NaN take-off altitude)
 @pytest.mark.autopilot
 @pytest.mark.slow
 @flies_px4
@@ -263,29 +286,6 @@ def test_hovering_after_its_own_take_off_refused_then_taken_over(sitl, tmp_path)
         land = client.command(mavlink2.MAV_CMD_DO_SET_MODE, 1, 4, 6, target_system=PX4.system_id)
         assert land.result == mavlink2.MAV_RESULT_ACCEPTED
         heartbeat(client, lambda m: not m.base_mode & _ARMED, timeout=40.0)
-    finally:
-        client.close()
-
-
-@pytest.mark.autopilot
-@pytest.mark.slow
-@flies_px4
-def test_demo_flight_lands_itself(sitl, tmp_path):
-    proc = autopilots.fly(sitl, tmp_path, "--trajectory", "demo")
-    code, out, err = autopilots.finish(proc, FLIGHT_TIMEOUT_S)
-    assert code == 0, err
-    assert "mavquad: landing: AUTO.LAND: MAV_RESULT_ACCEPTED" in err.splitlines()
-    assert "mavquad: the autopilot landed and disarmed the vehicle" in err.splitlines()
-    assert "refused" not in err
-    flight = autopilots.metrics(tmp_path)["flight"]
-    assert flight["rmse_m"] < 0.22, out  # measured 0.074 m (take-off, step, helix; rates)
-    log = np.genfromtxt(tmp_path / "flight.csv", delimiter=",", names=True)
-    assert log["z"].min() < -1.5  # the helix climbs from the 1 m take-off
-    # armed only once EKF2 had settled after its reset on the ground (its GPS one, here always)
-    assert reset_to_arming_s(tmp_path / "flight.tlog") >= RESET_SETTLE_S
-    client = autopilots.observe(sitl)
-    try:
-        assert not heartbeat(client).base_mode & _ARMED
     finally:
         client.close()
 
