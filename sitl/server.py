@@ -275,8 +275,12 @@ class SitlServer:
         self._controller_heard_s = time.monotonic()
 
     def _waits_for_controller(self) -> bool:
-        """Lockstep: time waits for a live controller, unless the autopilot itself flies the
-        vehicle (its hold, landing or take-off, or POSCTL in the air): that needs time to run."""
+        """Lockstep: time waits for a live controller that streams setpoints, unless the
+        autopilot itself flies the vehicle (its hold, landing or take-off, or POSCTL in the
+        air): that needs time to run.  A controller that streams none yet is waiting for the
+        vehicle's estimate itself: time runs for it (it stood still, and both waited)."""
+        if self._setpoint_wall is None:
+            return False
         if time.monotonic() - self._controller_heard_s >= CONTROLLER_ALIVE_S:
             return False
         commander = self.sim.commander

@@ -407,6 +407,25 @@ def test_lockstep_failsafe_runs_on_the_wall_clock(tmp_path):
     print(f"lockstep failsafe after {reaction_s:.3f} s of wall time without a setpoint")
 
 
+def test_lockstep_time_runs_for_a_controller_that_heartbeats_but_streams_nothing_yet(tmp_path):
+    """A controller that heartbeats from the SITL's first second but sends no setpoint yet
+    waits for the vehicle's estimate: time runs on after the lockstep timeout (it stood still,
+    and `mavquad fly` waited 120 s for a position estimate under load in CI)."""
+    sitl, client = start(tmp_path, "--lockstep")
+
+    def heartbeat() -> None:
+        client.mav.heartbeat_send(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, 8, 0, 0, 4)
+
+    try:
+        heartbeat()
+        seen = client.collect(3.0, every=heartbeat, every_s=0.5)
+        ticks = sorted({m.time_boot_ms for m in seen if m.get_type() == "ATTITUDE"})
+        assert len(ticks) > 50 and ticks[-1] - ticks[0] > 1000, ticks[-3:]  # ~2 s of time ran
+    finally:
+        client.close()
+        assert sitl.stop() == 0, sitl.log()
+
+
 def test_lockstep_waits_for_a_controller_whose_heartbeats_still_come(tmp_path):
     """Issue 15: in EXTERNAL, a 2.5 s pause in the setpoints of a controller that still sends
     its HEARTBEAT (a loaded host) neither runs time on nor fails safe; once its heartbeats stop
