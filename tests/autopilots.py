@@ -262,6 +262,23 @@ def take_off_own(sitl: AutopilotSitl) -> float:
         client.close()
 
 
+def altitude_band_m(sitl: AutopilotSitl, seconds: float) -> tuple[float, float]:
+    """The lowest and highest altitude (m) of the autopilot's LOCAL_POSITION_NED over the
+    next seconds: its own hover wanders (PX4 SIH's AUTO.LOITER: 2.52-2.79 m over 12 s after
+    its take-off, on a period of seconds; ArduPilot's GUIDED within centimetres)."""
+    client = observe(sitl)
+    try:
+        altitudes = [
+            -m.z
+            for m in client.collect(seconds)
+            if m.get_type() == "LOCAL_POSITION_NED" and m.get_srcSystem() == sitl.kind.system_id
+        ]
+        assert altitudes, f"no LOCAL_POSITION_NED in {seconds:g} s"
+        return min(altitudes), max(altitudes)
+    finally:
+        client.close()
+
+
 def altitude_now_m(sitl: AutopilotSitl) -> float:
     """The altitude (m) of the autopilot's next LOCAL_POSITION_NED."""
     client = observe(sitl)

@@ -115,6 +115,7 @@ def test_killed_controller_leaves_it_level_holding_altitude(sitl, tmp_path):
 
 LOITER, LAND = autopilots.ARDUPILOT_LOITER, autopilots.ARDUPILOT_LAND
 MAX_DROP_M = 0.3  # issue 14's bound on the altitude lost in a take-over
+HOVER_BAND_S = 6.0  # the autopilot's own hover watched before the refused flight
 
 
 def test_hovering_after_its_own_take_off_refused_then_taken_over(sitl, tmp_path):
@@ -122,16 +123,18 @@ def test_hovering_after_its_own_take_off_refused_then_taken_over(sitl, tmp_path)
     mavquad takes it over (no take-off), flies the helix from there and hands it back to
     LOITER, still flying (exit 0); the altitude never drops more than MAX_DROP_M."""
     set_guid_options(sitl, 8)
-    height_m = autopilots.take_off_own(sitl)
+    autopilots.take_off_own(sitl)
+    low_m, high_m = autopilots.altitude_band_m(sitl, HOVER_BAND_S)
     code, _, err = autopilots.finish(
         autopilots.fly(sitl, tmp_path / "refused", "--takeover", "refuse"), FLIGHT_TIMEOUT_S
     )
     assert code == 1, err
     assert "--takeover refuse leaves it to the autopilot as it is" in err
-    # what the refused flight saw (it may refuse before the first position) and the hover after
+    # the refused flight's altitudes (it may refuse before its first position) and the hover's
+    # after it, all within the autopilot's own hover band, taken before
     refused_altitudes = autopilots.tlog_altitudes_m(tmp_path / "refused" / "flight.tlog", ARDUPILOT)
     refused_altitudes.append(autopilots.altitude_now_m(sitl))
-    assert max(abs(a - height_m) for a in refused_altitudes) < 0.2
+    assert low_m - 0.1 < min(refused_altitudes) and max(refused_altitudes) < high_m + 0.1
     log_dir = tmp_path / "taken"
     helix = ("--trajectory", "helix", "--duration", "8")
     proc = autopilots.fly(sitl, log_dir, *helix, "--end", "hold")

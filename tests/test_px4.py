@@ -242,6 +242,7 @@ def test_demo_flight_lands_itself(sitl, tmp_path):
 
 AUTO_LOITER = autopilots.PX4_AUTO_LOITER
 MAX_DROP_M = 0.3  # issue 14's bound on the altitude lost in a take-over
+HOVER_BAND_S = 6.0  # the autopilot's own hover watched before the refused flight
 
 
 # After the demo (which needs a PX4 fresh from its boot, for the EKF2 reset it checks) and
@@ -254,17 +255,18 @@ def test_hovering_after_its_own_take_off_refused_then_taken_over(sitl, tmp_path)
     """AUTO.TAKEOFF, then AUTO.LOITER at 2.5 m: --takeover refuse leaves it so (exit 1); then
     mavquad takes it over (no take-off), flies the helix from there, hands it back to
     AUTO.LOITER, still flying (exit 0); the altitude never drops more than MAX_DROP_M."""
-    height_m = autopilots.take_off_own(sitl)
-    assert height_m > 2.0
+    assert autopilots.take_off_own(sitl) > 2.0
+    low_m, high_m = autopilots.altitude_band_m(sitl, HOVER_BAND_S)
     code, _, err = autopilots.finish(
         autopilots.fly(sitl, tmp_path / "refused", "--takeover", "refuse"), FLIGHT_TIMEOUT_S
     )
     assert code == 1, err
     assert "--takeover refuse leaves it to the autopilot as it is" in err
-    # what the refused flight saw (it may refuse before the first position) and the hover after
+    # the refused flight's altitudes (it may refuse before its first position) and the hover's
+    # after it, all within the autopilot's own hover band, taken before
     refused = autopilots.tlog_altitudes_m(tmp_path / "refused" / "flight.tlog", PX4)
     refused.append(autopilots.altitude_now_m(sitl))
-    assert max(abs(a - height_m) for a in refused) < 0.2
+    assert low_m - 0.1 < min(refused) and max(refused) < high_m + 0.1
     log_dir = tmp_path / "taken"
     helix = ("--trajectory", "helix", "--duration", "8")
     code, out, err = autopilots.finish(
