@@ -252,3 +252,22 @@ def test_full_thrust_ticks_count_commands_at_the_limit_clipped_or_planned():
     m = flight_metrics(log)
     assert m["full_thrust_ticks"] == 3 and m["motor_saturation_ticks"] == 1
     assert flight_metrics(make_log(n))["full_thrust_ticks"] is None  # no rotor columns
+
+
+def landing_log(ground_z_ned: float = 0.2) -> dict:
+    """A 1 m descent to a reference 0.15 m below the ground at ground_z_ned; the vehicle
+    tracks it 10 mm behind and then sits on the ground while the reference goes on down."""
+    t = np.linspace(0.0, 10.0, 1001)
+    z_ref = ground_z_ned - 1.0 + np.minimum(t / 5.0, 1.0) * 1.15  # down to 0.15 m below
+    z = np.minimum(z_ref - 0.01, ground_z_ned)  # 10 mm behind, stopped by the ground
+    return make_log(t=t, z=z, z_ref=z_ref)
+
+
+def test_a_reference_below_the_ground_is_left_out_of_the_tracking_errors():
+    """Pressed onto the ground the error is the ground's: with the ground given, max error is
+    the 10 mm of tracking, not the 0.15 m of the reference under the ground."""
+    log = landing_log()
+    assert flight_metrics(log)["max_error_m"] == pytest.approx(0.15, abs=1e-3)
+    pressed = flight_metrics(log, ground_z_ned=0.2)
+    assert pressed["max_error_m"] == pytest.approx(0.01, abs=1e-3)
+    assert pressed["rmse_m"] == pytest.approx(0.01, abs=1e-3)

@@ -232,3 +232,17 @@ def test_side_by_side_figure_draws_each_flight_against_the_limits(tmp_path, monk
         if line.get_color() == "tab:red"
     }
     assert limits == {45.0, 0.02, 1.0}
+
+
+def test_a_reference_below_the_ground_is_shaded_and_left_out_of_the_error_rows():
+    log = synthetic_log()
+    log["z_ref"] = np.where(log["t"] > 15.0, 0.15, log["z_ref"])  # 0.15 m under the ground at 0
+    fig = time_figure({"mpc": with_errors(log, 0.0)}, POSITION_ROWS + ERROR_ROWS, None, [])
+    try:
+        norm = _line(_axis(fig, "|error| (mm)"), "mpc").get_ydata()
+        labels = [h.get_label() for ax in fig.axes for h in ax.get_legend_handles_labels()[0]]
+    finally:
+        plt.close(fig)
+    below = log["t"] > 15.0
+    assert np.isnan(norm[below]).all() and np.isfinite(norm[~below]).all()
+    assert any(label.startswith("reference below the ground") for label in labels)

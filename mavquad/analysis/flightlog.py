@@ -24,6 +24,15 @@ LOG_COLUMNS = (
 )
 
 
+def reference_below_ground(log: dict, ground_z_ned: float | None) -> np.ndarray:
+    """Ticks whose position reference lies below the ground (z_ref deeper than ground_z_ned,
+    NED): a landing's reference ends under the ground to press the vehicle onto it, and the
+    error there is the ground's, not the controller's.  All False without a ground or z_ref."""
+    if ground_z_ned is None or "z_ref" not in log:
+        return np.zeros(len(log.get("t", ())), dtype=bool)
+    return np.asarray(log["z_ref"], dtype=float) > ground_z_ned
+
+
 class Phase(NamedTuple):
     """A named span of a flight (take-off, the pattern, landing ...; s, on the log's clock)."""
 

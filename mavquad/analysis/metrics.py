@@ -23,6 +23,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from mavquad.analysis.flightlog import reference_below_ground
 from mavquad.core.frames import tilt_rad, turn_xy_pairs
 
 Log = Mapping[str, np.ndarray]
@@ -96,11 +97,12 @@ def _error_vectors(log: Log) -> np.ndarray | None:
     return np.column_stack([np.asarray(log[a]) - np.asarray(log[f"{a}_ref"]) for a in POS_AXES])
 
 
-def _tracking_errors(log: Log, after_s: float) -> dict:
-    """3-D and per-axis RMS and max position error over t >= after_s."""
+def _tracking_errors(log: Log, after_s: float, ground_z_ned: float | None) -> dict:
+    """3-D and per-axis RMS and max position error over t >= after_s, the ticks whose reference
+    lies below the ground at ground_z_ned left out (`reference_below_ground`)."""
     err = _error_vectors(log)
     if err is not None:
-        err = err[np.asarray(log["t"]) >= after_s]
+        err = err[(np.asarray(log["t"]) >= after_s) & ~reference_below_ground(log, ground_z_ned)]
     if err is None or err.size == 0:
         return {"rmse_m": None, "rmse_axis_m": dict.fromkeys(POS_AXES), "max_error_m": None}
     norm = np.linalg.norm(err, axis=1)
@@ -184,14 +186,16 @@ def flight_metrics(
     step_axes: Sequence[str] | None = None,
     rmse_after_s: float = 0.0,
     heading_rad: float = 0.0,
+    ground_z_ned: float | None = None,
 ) -> dict:
     """Summarise tracking, attitude, actuator and compute metrics of one flight log.
 
     Position axes are those of the heading frame of heading_rad (x along it, y to its right;
-    north and east at 0).  Tracking errors use samples with t >= rmse_after_s.  With step_axes
-    (e.g. ("x", "y", "z")) a ``step`` entry holds step_response per axis, from the first to
-    the last reference value, timed from the first tick whose reference differs from the
-    initial one (t[0] if none does); ``z`` stays NED, see the module docstring.
+    north and east at 0).  Tracking errors use samples with t >= rmse_after_s, and with
+    ground_z_ned (the ground's z, NED) not those whose reference lies below the ground.  With
+    step_axes (e.g. ("x", "y", "z")) a ``step`` entry holds step_response per axis, from the
+    first to the last reference value, timed from the first tick whose reference differs from
+    the initial one (t[0] if none does); ``z`` stays NED, see the module docstring.
     """
     if heading_rad:
         log = dict(log)
@@ -201,7 +205,7 @@ def flight_metrics(
     t = np.asarray(log["t"], dtype=float)
     max_tilt = _max_tilt_deg(log)
     metrics = {
-        **_tracking_errors(log, rmse_after_s),
+        **_tracking_errors(log, rmse_after_s, ground_z_ned),
         "max_tilt_deg": max_tilt,
         "tilt_limit_deg": _opt_float(vehicle_tilt_limit_deg),
         "tilt_limit_exceeded": _tilt_exceeded(max_tilt, vehicle_tilt_limit_deg),

@@ -24,7 +24,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from mavquad.analysis.flightlog import Phase
+from mavquad.analysis.flightlog import Phase, reference_below_ground
 from mavquad.core.frames import tilt_rad
 from mavquad.core.vehicle import GRAVITY_MPS2
 from mavquad.planning.flatness import attitude_and_thrust
@@ -44,7 +44,11 @@ UNDER_ALPHA = 0.55  # of every overlaid log but the last, so the ones beneath sh
 PHASE_COLORS = ("0.93", "0.85")  # alternating shades of successive phases
 # a position reference whose flat attitude tilts beyond this jumps (a step): it has none to draw
 FLAT_TILT_MAX_DEG = 80.0
-FLAG_SPANS = {"safe": "safe command (telemetry lost)", "guard": "guard trip"}  # column: label
+FLAG_SPANS = {  # column: label
+    "safe": "safe command (telemetry lost)",
+    "guard": "guard trip",
+    "below_ground": "reference below the ground (left out of the errors)",
+}
 
 
 # (column, reference column, y label, scale applied to both columns)
@@ -88,12 +92,16 @@ def _as_logs(log_or_logs: Log | Mapping[str, Log]) -> Logs:
     return {"measured": log_or_logs}
 
 
-def with_errors(log: Log) -> Log:
-    """log plus error_x, error_y, error_up, error_norm (m) where it has a position reference."""
+def with_errors(log: Log, ground_z_ned: float | None = None) -> Log:
+    """log plus error_x, error_y, error_up, error_norm (m) where it has a position reference,
+    left out (NaN) where the reference lies below the ground at ground_z_ned, those ticks
+    flagged in below_ground (`reference_below_ground`, as the metrics leave them out)."""
     if not all(c in log for c in ("x", "y", "z", "x_ref", "y_ref", "z_ref")):
         return log
     error = np.column_stack([np.asarray(log[a]) - np.asarray(log[f"{a}_ref"]) for a in "xyz"])
     error[:, 2] *= -1.0  # up, as the altitude row
+    below = reference_below_ground(log, ground_z_ned)
+    error[below] = np.nan
     norm = np.linalg.norm(error, axis=1)
     return {
         **log,
@@ -101,6 +109,7 @@ def with_errors(log: Log) -> Log:
         "error_y": error[:, 1],
         "error_up": error[:, 2],
         "error_norm": norm,
+        "below_ground": below.astype(float),
     }
 
 
@@ -336,15 +345,18 @@ def plot_flight(
     out_dir: str | Path,
     title: str | None = None,
     phases: list[Phase] | None = None,
+    ground_z_ned: float | None = None,
 ) -> list[Path]:
     """Write path3d.png, position.png (with the tracking error), attitude.png and inputs.png;
     return the paths written.
 
     Pass one log, or {controller_name: log} to overlay controllers with a legend; phases
-    (on the logs' clock) are shaded and named.
+    (on the logs' clock) are shaded and named; with ground_z_ned (the ground's z, NED) the
+    ticks whose reference lies below the ground are shaded and left out of the error rows.
     """
     logs = {
-        name: with_tilt_reference(with_errors(log)) for name, log in _as_logs(log_or_logs).items()
+        name: with_tilt_reference(with_errors(log, ground_z_ned))
+        for name, log in _as_logs(log_or_logs).items()
     }
     phases = phases or []
     out = Path(out_dir)

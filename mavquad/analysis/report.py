@@ -28,11 +28,14 @@ def read_flights(log_dir: Path) -> dict:
     return logs
 
 
-def report(log_dir: Path, logs: dict | None = None) -> dict:
+def report(log_dir: Path, logs: dict | None = None, ground_z_ned: float | None = None) -> dict:
     """Metrics of each flight in log_dir (or of logs already read from them, by file stem);
-    also written to log_dir/metrics.json."""
+    also written to log_dir/metrics.json.  The ticks whose reference lies below the ground
+    (ground_z_ned, else summary.json's) are left out of the tracking errors."""
     logs = read_flights(log_dir) if logs is None else logs
-    metrics = {name: flight_metrics(log) for name, log in logs.items()}
+    if ground_z_ned is None:
+        ground_z_ned = read_summary(log_dir).get("ground_z_ned")
+    metrics = {name: flight_metrics(log, ground_z_ned=ground_z_ned) for name, log in logs.items()}
     (log_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
 
@@ -168,7 +171,13 @@ def plot(log_dir: Path) -> list[Path]:
     logs = read_flights(log_dir)
     summary = read_summary(log_dir)
     end_s = max((float(log["t"][-1]) for log in logs.values() if len(log["t"])), default=0.0)
-    return plot_flight(logs, log_dir, title(summary) or log_dir.name, phases(summary, end_s))
+    return plot_flight(
+        logs,
+        log_dir,
+        title(summary) or log_dir.name,
+        phases(summary, end_s),
+        summary.get("ground_z_ned"),
+    )
 
 
 def _unit(value, unit: str, decimals: int = 2) -> str:

@@ -32,7 +32,8 @@ def summarize(flight, log_dir: Path) -> str:
     """Write metrics.json and summary.json of a flown flight; return a few lines about it."""
     loop, options = flight.loop, flight.options
     log = read_csv(log_dir / "flight.csv")
-    metrics = report(log_dir, {"flight": log})["flight"]
+    ground_z_ned = float(flight.home[2])  # the ground under the plan's origin (the landing's)
+    metrics = report(log_dir, {"flight": log}, ground_z_ned)["flight"]
     stats = loop.stats
     wall_s = (stats.ended_s or time.monotonic()) - stats.started_s
     flown_s = float(log["t"][-1]) + loop.period_s
@@ -70,6 +71,7 @@ def summarize(flight, log_dir: Path) -> str:
         "handback": flight.handback,  # the hand-back ladder's steps
         "states": flight.states.transitions,  # (s since start, state) per transition
         "phases": _phases(flight.mission, flight.ended_at_s),
+        "ground_z_ned": ground_z_ned,  # references below it are left out of the errors
     }
     lines = [
         f"flew {options.trajectory} with {options.controller} over {flight.output_name} "
