@@ -192,6 +192,31 @@ def _flying(stats) -> bool:
     return stats["armed"] and stats["mode"] == "EXTERNAL" and stats["time_boot_ms"] > 0
 
 
+def test_a_lost_link_leaves_the_vehicle_to_its_own_failsafe(tmp_path):
+    """The link goes dark in flight and stays dark: after --heartbeat-timeout-s mavquad says
+    the link is lost and that the autopilot's own failsafe has the vehicle, tries no hand-back
+    (nothing would reach it), writes its logs and exits 1; the SITL's failsafe holds, lands and
+    disarms it by itself."""
+    relay_port, port = free_udp_port(), free_udp_port()
+    log_dir, stats_file = tmp_path / "log", tmp_path / "sitl.json"
+    relay = start_relay(relay_port, port, "--blackout", f"{BLACKOUT_AT_S}:600")
+    failsafe = ("--stats-file", str(stats_file), "--hold-before-land-s", "1")
+    sitl = start_sitl(relay_port, "generic", False, None, *failsafe)
+    try:
+        hover = ("--duration", "60", "--heartbeat-timeout-s", "2")
+        done = run_fly(port, log_dir, "hover", False, *hover)
+        landed = _wait_for(stats_file, lambda s: not s["armed"] and s["on_ground"], 60.0)
+    finally:
+        stop(sitl), stop(relay)
+    assert done.returncode == 1, done.stderr[-3000:]
+    assert "the link is lost; the autopilot's own failsafe has the vehicle" in done.stderr
+    summary = json.loads((log_dir / "summary.json").read_text())
+    assert summary["outcome"] == "error" and "link is lost" in summary["outcome_reason"]
+    assert summary["handback"] == [] and summary["landed_by"] is None
+    assert len(read_csv(log_dir / "flight.csv")["t"]) > 100  # the flight up to the loss is kept
+    assert landed["mode"] != "EXTERNAL"  # its own failsafe landed it, not our setpoints
+
+
 FIRST_FLIGHT_ROWS = 50  # flown ticks logged before the first vehicle is killed
 
 

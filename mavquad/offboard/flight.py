@@ -57,11 +57,9 @@ switch) a signal ends the program with exit 4, the vehicle left as it was.
 The guard (`mavquad.guard`, limits in `ControllerConfig.guard`) checks every tick in flight; a
 tripped tick's command is never sent.  A trip, and every error while the vehicle is armed (an
 exception in the telemetry handler included: the link records it, `_supervise` raises it),
-ends our commands and hands the vehicle back by a ladder: the autopilot's hold mode, then its
-LAND (LAND_TRIES, backoff), waiting for it to land and disarm itself (on the ground and still
-armed LANDED_TIMEOUT_S later: disarmed); LAND refused, unanswered or not landing: our
-controller lands it itself and disarms on the ground; that failing too, LAND again every
-LAND_RETRY_S.  No exit while armed, but for SIGQUIT or a lost link (no HEARTBEAT for
+ends our commands and hands the vehicle back by a ladder (`mavquad.offboard.handback`): the
+autopilot's hold mode, then its LAND, else our controller lands it, else LAND again until it
+disarms.  No exit while armed, but for SIGQUIT or a lost link (no HEARTBEAT for
 --heartbeat-timeout-s: the autopilot's own failsafe has it, exit 1).  The status line says
 who is landing it; summary.json has the ladder's steps ("handback") and "landed_by".
 A trip exits 3.  `--inject-fault KIND@SECONDS` (tests) raises once in the telemetry handler,
@@ -100,6 +98,24 @@ from mavquad.mavlink.telemetry import (
     ONBOARD_COMPONENT,
     Telemetry,
 )
+from mavquad.offboard.errors import (
+    EXIT_INTERRUPTED,
+    EXIT_REFUSED,
+    EXIT_USAGE,
+    EmergencyStopped,
+    FlightError,
+    GuardTripped,
+    Interrupted,
+    LinkLost,
+)
+from mavquad.offboard.handback import (
+    ARM_TIMEOUT_S,
+    LAND_ANSWER_S,
+    LANDED_TIMEOUT_S,
+    HandBack,
+    OwnLanding,
+    never,
+)
 from mavquad.offboard.loop import FLIGHT_COLUMNS, ControlLoop, warn
 from mavquad.offboard.options import FlightOptions
 from mavquad.offboard.outputs import Autopilot, autopilot_for, make_output
@@ -119,11 +135,8 @@ from mavquad.planning.trajectories import (
     mission,
 )
 
-EXIT_REFUSED, EXIT_USAGE, EXIT_GUARD, EXIT_INTERRUPTED = 1, 2, 3, 4
 PRESTREAM_S = 1.0  # setpoints stream this long before mode switch and arming (PX4: > 2 Hz, ~1 s)
 MODE_TIMEOUT_S = 5.0
-ARM_TIMEOUT_S = 3.5  # 8 tries (0.25 s, then every 0.5 s): on a link losing 20 % each way
-# one try in three goes unanswered, and all eight about once in 3000
 STREAM_ACK_TIMEOUT_S = 1.0  # SET_MESSAGE_INTERVAL is only a request: no ACK is not an error
 PARAM_TIMEOUT_S = 1.0  # for the parameters asked for; those untold take their defaults
 # before arming the estimate must have been at rest (AT_REST_SPEED_MPS) this long, and its
@@ -137,13 +150,10 @@ READY_TIMEOUT_S = 120.0  # for position and pre-arm readiness (ArduPilot SITL: ~
 RATE_SHARE_MIN = 0.8  # samples/s (counted while setpoints stream before arming) below this
 # share of the loop rate are warned about
 AUTOPILOT_LAND_TIMEOUT_S = 40.0  # for its LAND to disarm (PX4 SIH from 1 m: ~10 s)
-LANDED_TIMEOUT_S = 5.0  # after the landing reference ends, disarm even without touchdown
 LIFTOFF_M = 0.05  # above home: airborne (when the vehicle does not say so)
 EXTENDED_SYS_STATE_HZ = 5.0
 SUPERVISOR_PERIOD_S = 0.05
 
-HOLD_S = 1.0  # hand-back: time in the autopilot's hold mode to brake, before its LAND
-HANDBACK_LAND_TIMEOUT_S = 60.0  # for the autopilot to land and disarm (PX4 SIH: ~20 s)
 # the hover thrust is learned in the settle after the take-off, or in the hold after a
 # take-over, from this long into it (the climb's end, the mode switch, are over by then)
 LEARN_AFTER_S = 0.75
@@ -164,56 +174,8 @@ IN_THE_AIR = (
     mavlink2.MAV_LANDED_STATE_TAKEOFF,
     mavlink2.MAV_LANDED_STATE_LANDING,
 )
-# the hand-back ladder: hold, then the autopilot's LAND (tries, each answered within
-# LAND_ANSWER_S, backoff doubling from LAND_BACKOFF_S), else our own landing; once all fail,
-# LAND again every LAND_RETRY_S until disarmed, SIGQUIT or the link is lost
-LAND_TRIES = 3
-LAND_ANSWER_S = 2.0
-LAND_BACKOFF_S = 0.5
-LAND_RETRY_S = 5.0
-OWN_LANDING_TIMEOUT_S = 30.0  # for our landing to touch down once the offboard mode is ours
 HEARTBEAT_TELL_S = 1.0  # the heartbeat wait says what it waits for after this long
 FAULTS = ("telemetry", "nan-command")  # --inject-fault KIND@SECONDS (flight time)
-
-
-class FlightError(Exception):
-    """A flight that cannot go on; `code` is the exit status."""
-
-    def __init__(self, message: str, code: int = EXIT_REFUSED, hand_back: bool = True):
-        super().__init__(message)
-        self.code = code
-        self.hand_back = hand_back  # False: the vehicle is not ours to land (another pilot)
-
-
-class GuardTripped(FlightError):
-    """The guard found the flight outside its envelope."""
-
-    def __init__(self, reason: str):
-        super().__init__(f"guard tripped: {reason}", EXIT_GUARD)
-
-
-class Interrupted(Exception):
-    """A signal arrived before take-off."""
-
-
-class EmergencyStopped(Exception):
-    """SIGQUIT: the vehicle was disarmed where it was (forced)."""
-
-
-class LinkLost(FlightError):
-    """No HEARTBEAT for --heartbeat-timeout-s: the autopilot's own failsafe has the vehicle."""
-
-    def __init__(self, lost_s: float):
-        super().__init__(
-            f"no heartbeat for {lost_s:g} s: the link is lost; the autopilot's own failsafe "
-            "has the vehicle",
-            hand_back=False,
-        )
-
-
-def _never() -> bool:
-    """A condition that never comes: `Flight._watch_for` then just waits, watchfully."""
-    return False
 
 
 class Flight:
@@ -258,7 +220,7 @@ class Flight:
         self.landed_by: str | None = None  # "autopilot" or "mavquad", once it landed
         self._fault = options.inject_fault  # (kind, flight time s) or None
         self._fault_armed = False  # the telemetry handler raises at the next message
-        self._phase_override: str | None = None  # the status line's phase in the hand-back
+        self.ladder: HandBack | None = None  # the hand-back, once it began
         quiet = options.quiet
         self.status = StatusLine(quiet=quiet)  # the live line on stderr while flying
         self.progress = Progress(quiet=quiet)  # a line now and then while waiting
@@ -366,7 +328,7 @@ class Flight:
             self.loop.stop()
         self.emergency_stop = False  # acted on: the disarm's own waits must not recurse
         with contextlib.suppress(FlightError):
-            await self._disarm(force=True)
+            await self.disarm(force=True)
         self.states.enter(State.DONE, "emergency stop")
 
     def _ended(self, outcome: str, reason: str | None) -> None:
@@ -800,7 +762,7 @@ class Flight:
                 await self._set_mode()
             except FlightError:
                 with contextlib.suppress(FlightError):
-                    await self._disarm(force=False)  # still on the ground
+                    await self.disarm(force=False)  # still on the ground
                 raise
         armed_s = time.monotonic()
         await self._until(lambda: time.monotonic() - armed_s >= self.autopilot.spool_s)
@@ -919,7 +881,7 @@ class Flight:
                 return await self._land_by_autopilot()
             if self._landing_at_ground() and self._touched_down():
                 break
-        await self._disarm(force=False, patience_s=LANDED_TIMEOUT_S)
+        await self.disarm(force=False, patience_s=LANDED_TIMEOUT_S)
         self.landed_by = "mavquad"
         self.states.enter(State.DONE, "landed and disarmed")
         return EXIT_INTERRUPTED if self.signals else 0
@@ -948,8 +910,8 @@ class Flight:
         self.loop.stop()
         self.states.enter(State.HANDED_BACK, f"--end hold: {ap.hold_name}")
         result = await self._set_mode_retried(ap.hold_params, MODE_TIMEOUT_S)
-        self._step(f"--end hold: {ap.hold_name}: {result_name(result)}")
-        shown = result == mavlink2.MAV_RESULT_ACCEPTED and await self._watch_for(
+        self.step(f"--end hold: {ap.hold_name}: {result_name(result)}")
+        shown = result == mavlink2.MAV_RESULT_ACCEPTED and await self.watch_for(
             MODE_TIMEOUT_S, lambda: self.telemetry.heartbeat.custom_mode == ap.hold_custom_mode
         )
         if not shown:
@@ -1074,10 +1036,10 @@ class Flight:
         return span is not None and self.loop.plan_time_s >= span[0]
 
     async def _land_by_autopilot(self) -> int:
-        """The pattern is flown: stop commanding, the landing ladder (`_land_ladder`): the
+        """The pattern is flown: stop commanding, the landing ladder (`HandBack.land`): the
         autopilot's LAND, else ours; returns once disarmed."""
         self.loop.stop()
-        await self._land_ladder("landing", AUTOPILOT_LAND_TIMEOUT_S)
+        self.landed_by = await self._ladder().land("landing", AUTOPILOT_LAND_TIMEOUT_S)
         return EXIT_INTERRUPTED if self.signals else 0
 
     def _landing_at_ground(self) -> bool:
@@ -1095,7 +1057,7 @@ class Flight:
             return True
         return False
 
-    async def _disarm(self, force: bool, patience_s: float = 0.0) -> None:
+    async def disarm(self, force: bool, patience_s: float = 0.0) -> None:
         """Disarm; a refusal is asked again for patience_s (its land detector may lag ours)."""
         deadline = time.monotonic() + patience_s
         while True:
@@ -1111,7 +1073,7 @@ class Flight:
 
     async def _hand_back_if_armed(self) -> int | None:
         """After an error: if the vehicle may still be armed, hand it to the autopilot (the
-        ladder, `_hand_back`); EXIT_INTERRUPTED if SIGQUIT ended it, else None."""
+        ladder, `HandBack.hand_back`); EXIT_INTERRUPTED if SIGQUIT ended it, else None."""
         if self.autopilot is None or self.link is None:
             return None
         if self.telemetry.heartbeat is not None and not self.telemetry.armed:
@@ -1127,127 +1089,24 @@ class Flight:
         return None
 
     async def _hand_back(self, hold: bool) -> None:
-        """Stop commanding; the autopilot's hold mode (if hold) to brake, then the landing
-        ladder (`_land_ladder`); returns once disarmed (SIGQUIT: EmergencyStopped; the link
-        lost: LinkLost)."""
+        """Stop commanding and climb the hand-back ladder (`HandBack.hand_back`); returns once
+        disarmed (SIGQUIT: EmergencyStopped; the link lost: LinkLost)."""
         if self.loop is not None:
             self.loop.stop()
-        ap = self.autopilot
-        self.states.enter(State.HANDED_BACK, ap.hold_name if hold else ap.land_name)
-        if hold:
-            result = await self._set_mode_once(ap.hold_params, LAND_ANSWER_S)
-            self._step(f"handing back: {ap.hold_name}: {result_name(result)}")
-            if result == mavlink2.MAV_RESULT_ACCEPTED:
-                await self._watch_for(HOLD_S, _never)
-        await self._land_ladder("handing back", HANDBACK_LAND_TIMEOUT_S)
+        self.landed_by = await self._ladder().hand_back(hold)
 
-    async def _land_ladder(self, why: str, timeout_s: float) -> None:
-        """Land and disarm, whatever the autopilot does: its LAND (`_autopilot_lands`), else
-        our own landing (`_land_ourselves`), else its LAND again every LAND_RETRY_S; returns
-        once disarmed.  No exit while armed: only SIGQUIT (EmergencyStopped) or a lost link
-        (LinkLost) end it sooner."""
-        self.states.enter(State.LANDING, why)
-        if await self._autopilot_lands(why, timeout_s):
-            return
-        if await self._land_ourselves():
-            return
-        self._step(
-            f"still armed: {self.autopilot.land_name} again every {LAND_RETRY_S:g} s until it "
-            "disarms (SIGQUIT: emergency stop)"
+    def _ladder(self) -> HandBack:
+        """The hand-back ladder for the vehicle as it is now (its status line phase shown)."""
+        own = None
+        if self.loop is not None:
+            ticks = math.ceil(PRESTREAM_S * self.config.rate_hz)
+            own = OwnLanding(self.loop, self._start_loop, self._set_mode, ticks)
+        self.ladder = HandBack(
+            self, self.client, self.telemetry, self.autopilot, self.states, self.home[2], own
         )
-        while not await self._autopilot_lands(why, timeout_s):
-            await self._watch_for(LAND_RETRY_S, lambda: not self.telemetry.armed)
+        return self.ladder
 
-    async def _autopilot_lands(self, why: str, timeout_s: float) -> bool:
-        """Switch to the autopilot's LAND (LAND_TRIES, with backoff) and wait for it to disarm
-        the vehicle; on the ground but still armed LANDED_TIMEOUT_S later, disarm.  True once
-        disarmed; False if LAND is refused or unanswered, or no landing within timeout_s."""
-        ap, telemetry = self.autopilot, self.telemetry
-        result = None
-        for attempt in range(LAND_TRIES):
-            result = await self._set_mode_once(ap.land_params, LAND_ANSWER_S)
-            self._step(f"{why}: {ap.land_name}: {result_name(result)}")
-            if result == mavlink2.MAV_RESULT_ACCEPTED or not telemetry.armed:
-                break
-            await self._watch_for(LAND_BACKOFF_S * 2**attempt, lambda: not telemetry.armed)
-        if result != mavlink2.MAV_RESULT_ACCEPTED:
-            return not telemetry.armed
-        self._phase_override = f"landing ({ap.land_name})"
-        ground_since = [None]
-
-        def landed_long_enough() -> bool:
-            if not telemetry.on_ground(self.home[2]):
-                ground_since[0] = None
-                return False
-            ground_since[0] = ground_since[0] or time.monotonic()
-            return time.monotonic() - ground_since[0] >= LANDED_TIMEOUT_S
-
-        done = await self._watch_for(timeout_s, lambda: not telemetry.armed or landed_long_enough())
-        if done and telemetry.armed:
-            self._step(f"on the ground {LANDED_TIMEOUT_S:g} s and still armed: disarming")
-            try:
-                await self._disarm(force=False, patience_s=LANDED_TIMEOUT_S)
-            except FlightError as exc:
-                self._step(str(exc))
-                return False
-            await self._watch_for(ARM_TIMEOUT_S, lambda: not telemetry.armed)  # its HEARTBEAT
-        if telemetry.armed:
-            self._step(f"{ap.land_name} did not land the vehicle within {timeout_s:g} s")
-            return False
-        self._step("the autopilot landed and disarmed the vehicle")
-        self.landed_by = "autopilot"
-        self.states.enter(State.DONE, "landed and disarmed")
-        return True
-
-    async def _land_ourselves(self) -> bool:
-        """The autopilot will not land it: our controller lands it from where it is (the
-        stream first, then the offboard mode), then disarms on the ground.  True once
-        disarmed; False without fresh telemetry (in lockstep the stream brings it back) or
-        if the offboard mode is refused."""
-        loop, telemetry = self.loop, self.telemetry
-        if loop is None:
-            return False
-        self._step("the autopilot did not land it: mavquad lands it")
-        loop.resume()
-        self._start_loop()
-        self._phase_override = "landing (mavquad)"
-        first = loop.sent
-        ticks = math.ceil(PRESTREAM_S * self.config.rate_hz)
-        fresh = await self._watch_for(
-            OWN_LANDING_TIMEOUT_S,
-            lambda: loop.sent - first >= ticks and not telemetry.stale(time.monotonic()),
-        )
-        try:
-            if not fresh:
-                raise FlightError("no fresh telemetry to land on")
-            await self._set_mode()
-        except FlightError as exc:
-            self._step(f"our landing: {exc}")
-            loop.stop()
-            return False
-        here, heading = telemetry.sample.state[:3].copy(), float(telemetry.sample.state[5])
-        loop.release(Sequence(here, [landing_segment(here, self.home[2])], heading))
-        landed = await self._watch_for(
-            OWN_LANDING_TIMEOUT_S,
-            lambda: not telemetry.armed or telemetry.on_ground(self.home[2]),
-        )
-        if not landed:
-            self._step(f"our landing did not touch down within {OWN_LANDING_TIMEOUT_S:g} s")
-        try:
-            if telemetry.armed:
-                await self._disarm(force=False, patience_s=LANDED_TIMEOUT_S)
-                await self._watch_for(ARM_TIMEOUT_S, lambda: not telemetry.armed)
-        except FlightError as exc:
-            self._step(f"our landing: {exc}")
-            return False
-        finally:
-            loop.stop()
-        self._step("mavquad landed and disarmed the vehicle")
-        self.landed_by = "mavquad"
-        self.states.enter(State.DONE, "landed and disarmed")
-        return True
-
-    def _step(self, text: str) -> None:
+    def step(self, text: str) -> None:
         """One step of the hand-back, said on stderr and kept for summary.json."""
         self.handback.append(text)
         warn(text)
@@ -1263,7 +1122,7 @@ class Flight:
         if self.loop is not None and self.loop.flying:
             self.status.update(self._snapshot())
 
-    async def _watch_for(self, timeout_s: float, condition) -> bool:
+    async def watch_for(self, timeout_s: float, condition) -> bool:
         """Pause until condition() or timeout_s; whether it came."""
         deadline = time.monotonic() + timeout_s
         while not condition():
@@ -1280,7 +1139,7 @@ class Flight:
             result = await self._set_mode_once(params, min(left, LAND_ANSWER_S))
             if result == mavlink2.MAV_RESULT_ACCEPTED:
                 return result
-            await self._watch_for(min(pause_s, max(0.0, deadline - time.monotonic())), _never)
+            await self.watch_for(min(pause_s, max(0.0, deadline - time.monotonic())), never)
             pause_s *= 2
         return result
 
@@ -1306,8 +1165,8 @@ class Flight:
     def _phase(self) -> str:
         """The mission segment the plan's clock is in (the landing after a replan); in the
         hand-back, who is landing it."""
-        if self._phase_override is not None:
-            return self._phase_override
+        if self.ladder is not None and self.ladder.phase is not None:
+            return self.ladder.phase
         plan, t_s = self.loop.plan.trajectory, self.loop.plan_time_s
         phase = "before take-off"
         for segment, start_s in zip(plan.segments, plan.start_s, strict=True):
