@@ -178,7 +178,8 @@ def build_tick(
     delay compensation (predicting at most max_predict_ticks; initial_wrench: the command
     before the first, the hover by default), the guard of config.guard (None: unguarded), and
     the plan of trajectory over span_s, not started."""
-    controller = controller or config.build_controller(vehicle)
+    if controller is None:
+        controller = config.build_controller(vehicle)
     estimator = DelayCompensator(
         config.build_estimator(vehicle, initial_state),
         first_tick,

@@ -238,8 +238,9 @@ def heartbeat(client: Client, kind: Kind, condition=lambda m: True, timeout: flo
 
 def take_off_own(sitl: AutopilotSitl) -> float:
     """The autopilot's own take-off to a hover (ArduPilot: GUIDED, arm, NAV_TAKEOFF to
-    OWN_TAKEOFF_HEIGHT_M; PX4: AUTO.TAKEOFF, arm, its AUTO.LOITER), arming retried until its
-    pre-arm checks pass; the altitude (m) it hovers at."""
+    OWN_TAKEOFF_HEIGHT_M; PX4: NAV_TAKEOFF to 2.5 m over its ground, AUTO.TAKEOFF, arm, its
+    AUTO.LOITER), arming retried until its pre-arm checks pass, a failed take-off disarmed
+    (forced); the altitude (m) it hovers at."""
     client = observe(sitl)
     try:
         try:
@@ -363,3 +364,34 @@ def tlog_altitudes_m(tlog: Path, kind: Kind) -> list[float]:
             altitudes.append(-msg.z)
     log.close()
     return altitudes
+
+
+MAX_DROP_M = 0.3  # issue 14's bound on the altitude lost in a take-over
+HOVER_BAND_S = 6.0  # the autopilot's own hover watched before the refused flight
+TAKEOVER_TIMEOUT_S = 240.0  # for each of the two flights (readiness after a landing: 5-15 s)
+
+
+def refused_then_taken_over(sitl: AutopilotSitl, tmp_path: Path) -> tuple[float, dict, str]:
+    """The vehicle hovering under the autopilot (after `take_off_own`): `--takeover refuse`
+    exits 1 and leaves its altitude within the hover band watched HOVER_BAND_S before
+    (+-0.1 m); then the helix taken over and handed back with --end hold, exit 0.  The
+    altitude the take-over lost (m), its summary.json and its stderr."""
+    low_m, high_m = altitude_band_m(sitl, HOVER_BAND_S)
+    code, _, err = finish(
+        fly(sitl, tmp_path / "refused", "--takeover", "refuse"), TAKEOVER_TIMEOUT_S
+    )
+    assert code == 1, err
+    assert "--takeover refuse leaves it to the autopilot as it is" in err
+    # the refused flight's altitudes (it may refuse before its first position) and the hover's
+    # after it, all within the autopilot's own hover band, taken before
+    refused = tlog_altitudes_m(tmp_path / "refused" / "flight.tlog", sitl.kind)
+    refused.append(altitude_now_m(sitl))
+    assert low_m - 0.1 < min(refused) and max(refused) < high_m + 0.1
+    log_dir = tmp_path / "taken"
+    helix = ("--trajectory", "helix", "--duration", "8", "--end", "hold")
+    code, _, err = finish(fly(sitl, log_dir, *helix), TAKEOVER_TIMEOUT_S)
+    assert code == 0, err
+    altitudes = tlog_altitudes_m(log_dir / "flight.tlog", sitl.kind)
+    summary = json.loads((log_dir / "summary.json").read_text())
+    assert summary["started"] == "in the air" and "takeoff" not in summary["phases"]
+    return max(0.0, altitudes[0] - min(altitudes)), summary, err

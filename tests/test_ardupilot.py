@@ -7,7 +7,6 @@ LAND) that sets the bit with consent, and a flight whose controller is killed in
 
 from __future__ import annotations
 
-import json
 import math
 
 import autopilots
@@ -114,8 +113,6 @@ def test_killed_controller_leaves_it_level_holding_altitude(sitl, tmp_path):
 
 
 LOITER, LAND = autopilots.ARDUPILOT_LOITER, autopilots.ARDUPILOT_LAND
-MAX_DROP_M = 0.3  # issue 14's bound on the altitude lost in a take-over
-HOVER_BAND_S = 6.0  # the autopilot's own hover watched before the refused flight
 
 
 def test_hovering_after_its_own_take_off_refused_then_taken_over(sitl, tmp_path):
@@ -124,28 +121,9 @@ def test_hovering_after_its_own_take_off_refused_then_taken_over(sitl, tmp_path)
     LOITER, still flying (exit 0); the altitude never drops more than MAX_DROP_M."""
     set_guid_options(sitl, 8)
     autopilots.take_off_own(sitl)
-    low_m, high_m = autopilots.altitude_band_m(sitl, HOVER_BAND_S)
-    code, _, err = autopilots.finish(
-        autopilots.fly(sitl, tmp_path / "refused", "--takeover", "refuse"), FLIGHT_TIMEOUT_S
-    )
-    assert code == 1, err
-    assert "--takeover refuse leaves it to the autopilot as it is" in err
-    # the refused flight's altitudes (it may refuse before its first position) and the hover's
-    # after it, all within the autopilot's own hover band, taken before
-    refused_altitudes = autopilots.tlog_altitudes_m(tmp_path / "refused" / "flight.tlog", ARDUPILOT)
-    refused_altitudes.append(autopilots.altitude_now_m(sitl))
-    assert low_m - 0.1 < min(refused_altitudes) and max(refused_altitudes) < high_m + 0.1
-    log_dir = tmp_path / "taken"
-    helix = ("--trajectory", "helix", "--duration", "8")
-    proc = autopilots.fly(sitl, log_dir, *helix, "--end", "hold")
-    code, out, err = autopilots.finish(proc, FLIGHT_TIMEOUT_S)
-    assert code == 0, err
-    altitudes = autopilots.tlog_altitudes_m(log_dir / "flight.tlog", ARDUPILOT)
-    drop_m = max(0.0, altitudes[0] - min(altitudes))
-    summary = json.loads((log_dir / "summary.json").read_text())
+    drop_m, summary, err = autopilots.refused_then_taken_over(sitl, tmp_path)
     print(f"ArduPilot take-over: drop {drop_m * 1e3:.0f} mm, helix {summary['pattern']}")
-    assert drop_m <= MAX_DROP_M
-    assert summary["started"] == "in the air" and "takeoff" not in summary["phases"]
+    assert drop_m <= autopilots.MAX_DROP_M
     assert summary["pattern"]["rmse_m"] < 0.15
     assert "handed back: LOITER, still flying" in err
     client = autopilots.observe(sitl)

@@ -22,7 +22,9 @@ def _fly(trajectory, seconds, config=CONFIG, **options):
     x0 = np.zeros(12)
     x0[:3] = trajectory.start_ned
     plant = Plant(VEHICLE, options.pop("wind", None), state=x0)
-    return fly(VEHICLE, plant, config, trajectory, seconds, **options)
+    result = fly(VEHICLE, plant, config, trajectory, seconds, **options)
+    assert result.trip is None, result.trip  # in process the guard flies too: a trip cuts the log
+    return result
 
 
 def test_force_estimate_converges_to_the_drag():

@@ -18,6 +18,7 @@ from pymavlink import mavutil
 
 from mavquad import loopback
 from mavquad.loopback import free_udp_port, sitl_command, sitl_links, spawn, stop
+from mavquad.offboard.rate_check import TICK_SHARE_MAX
 
 FLY_TIMEOUT_S = 300  # a real-time flight on a loaded host; a hang fails here, not in CI's limit
 
@@ -88,7 +89,7 @@ def test_step_over_mavlink(tmp_path, profile, lockstep):
     else:  # the tick timed before take-off, at the flight's rate
         check = summary["tick_check"]
         assert check["rate_hz"] == 100.0 and check["ticks"] == 300
-        assert 0 < check["p50_ms"] <= check["p99_ms"]
+        assert check["fits"] and check["tick_share_max"] == TICK_SHARE_MAX  # the verdict flown
 
 
 def test_step_with_attitude_setpoints_through_the_px4_loops(tmp_path):

@@ -210,7 +210,9 @@ def test_the_rotor_margin_keeps_the_feedback_off_the_rotor_limits():
                 sigma_position_m=0.02, sigma_attitude_rad=math.radians(0.5), seed=seed
             )
             plant = Plant(VEHICLE, None, state=np.zeros(12), ground_z_ned_m=10.0)
-            log = fly(VEHICLE, plant, noisy, climb, duration + 2.0, sensors).log
+            result = fly(VEHICLE, plant, noisy, climb, duration + 2.0, sensors)
+            assert result.trip is None, result.trip  # a trip would cut the log it counts
+            log = result.log
             wrench = np.vstack([log["thrust_n"], log["tau_x"], log["tau_y"], 0 * log["tau_z"]])
             demand = mixer.rotor_thrusts(wrench) / VEHICLE.motor_thrust_max_n
             print(f"shaped to {share:.2f}, seed {seed}: rotors asked up to {demand.max():.3f}")

@@ -9,7 +9,6 @@ messages PX4 sends (ODOMETRY, its reset counter, bit-cast integer parameters, pr
 
 from __future__ import annotations
 
-import json
 import math
 import struct
 import time
@@ -241,8 +240,6 @@ def test_demo_flight_lands_itself(sitl, tmp_path):
 
 
 AUTO_LOITER = autopilots.PX4_AUTO_LOITER
-MAX_DROP_M = 0.3  # issue 14's bound on the altitude lost in a take-over
-HOVER_BAND_S = 6.0  # the autopilot's own hover watched before the refused flight
 
 
 # After the demo (which needs a PX4 fresh from its boot, for the EKF2 reset it checks) and
@@ -256,29 +253,9 @@ def test_hovering_after_its_own_take_off_refused_then_taken_over(sitl, tmp_path)
     mavquad takes it over (no take-off), flies the helix from there, hands it back to
     AUTO.LOITER, still flying (exit 0); the altitude never drops more than MAX_DROP_M."""
     assert autopilots.take_off_own(sitl) > 2.0
-    low_m, high_m = autopilots.altitude_band_m(sitl, HOVER_BAND_S)
-    code, _, err = autopilots.finish(
-        autopilots.fly(sitl, tmp_path / "refused", "--takeover", "refuse"), FLIGHT_TIMEOUT_S
-    )
-    assert code == 1, err
-    assert "--takeover refuse leaves it to the autopilot as it is" in err
-    # the refused flight's altitudes (it may refuse before its first position) and the hover's
-    # after it, all within the autopilot's own hover band, taken before
-    refused = autopilots.tlog_altitudes_m(tmp_path / "refused" / "flight.tlog", PX4)
-    refused.append(autopilots.altitude_now_m(sitl))
-    assert low_m - 0.1 < min(refused) and max(refused) < high_m + 0.1
-    log_dir = tmp_path / "taken"
-    helix = ("--trajectory", "helix", "--duration", "8")
-    code, out, err = autopilots.finish(
-        autopilots.fly(sitl, log_dir, *helix, "--end", "hold"), FLIGHT_TIMEOUT_S
-    )
-    assert code == 0, err
-    altitudes = autopilots.tlog_altitudes_m(log_dir / "flight.tlog", PX4)
-    drop_m = max(0.0, altitudes[0] - min(altitudes))
-    summary = json.loads((log_dir / "summary.json").read_text())
+    drop_m, summary, err = autopilots.refused_then_taken_over(sitl, tmp_path)
     print(f"PX4 take-over: drop {drop_m * 1e3:.0f} mm, helix {summary['pattern']}")
-    assert drop_m <= MAX_DROP_M
-    assert summary["started"] == "in the air" and "takeoff" not in summary["phases"]
+    assert drop_m <= autopilots.MAX_DROP_M
     assert summary["pattern"]["rmse_m"] < 0.25
     assert "handed back: AUTO.LOITER, still flying" in err
     client = autopilots.observe(sitl)

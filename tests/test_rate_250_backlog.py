@@ -83,7 +83,9 @@ def test_drain_handles_every_sample_already_waiting():
     async def scenario():
         link, telemetry, vehicle = await _listening()
         try:
-            for index in range(1, 101):  # 200 datagrams queued before the event loop reads any
+            # 200 datagrams queued before the event loop reads any (a default 212 kB receive
+            # buffer holds ~256 of these)
+            for index in range(1, 101):
                 vehicle.send(index)
             first = await telemetry.wait_sample(1.0)
             await telemetry.drain(1.0)
@@ -106,7 +108,7 @@ def test_drain_returns_at_once_on_an_empty_link():
         finally:
             await link.close()
 
-    assert asyncio.run(scenario()) < 1.0
+    assert asyncio.run(scenario()) < 1.0  # against its 5 s budget: it did not spend it
 
 
 def test_the_tick_after_a_slow_one_answers_the_newest_sample():
@@ -130,8 +132,9 @@ def test_the_tick_after_a_slow_one_answers_the_newest_sample():
             output = IdleOutput(hold)
             loop = ControlLoop(telemetry, output, VEHICLE, ControllerConfig(rate_hz=250.0), PLAN)
             task = asyncio.create_task(loop.run())
-            while len(output.answered) <= slow_tick:
-                await asyncio.sleep(0.01)
+            async with asyncio.timeout(5.0):  # a loop that stops ticking fails, never hangs
+                while len(output.answered) <= slow_tick:
+                    await asyncio.sleep(0.01)
             loop.stop()
             await task
             return output.answered

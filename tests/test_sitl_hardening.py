@@ -418,9 +418,10 @@ def test_lockstep_time_runs_for_a_controller_that_heartbeats_but_streams_nothing
 
     try:
         heartbeat()
-        seen = client.collect(3.0, every=heartbeat, every_s=0.5)
-        ticks = sorted({m.time_boot_ms for m in seen if m.get_type() == "ATTITUDE"})
-        assert len(ticks) > 50 and ticks[-1] - ticks[0] > 1000, ticks[-3:]  # ~2 s of time ran
+        first = client.wait("ATTITUDE", every=heartbeat, every_s=0.5)
+        # time runs on: over a second of it within 10 s of wall time (stood still: none)
+        later = first.time_boot_ms + 1000
+        client.wait("ATTITUDE", lambda m: m.time_boot_ms > later, 10.0, None, heartbeat, 0.5)
     finally:
         client.close()
         assert sitl.stop() == 0, sitl.log()

@@ -284,7 +284,10 @@ def markdown(result: dict) -> str:
 
 
 def _fits(check: dict) -> bool:
-    """The check's verdict on a flight's recorded tick cost (`rate_check.TickCost.fits`)."""
+    """The verdict the flight was checked with (summary.json's tick_check); a record from
+    before the verdict was kept is judged by today's `rate_check.TickCost.fits`."""
+    if "fits" in check:
+        return check["fits"]
     return TickCost(**check).fits
 
 

@@ -661,7 +661,7 @@ class Flight:
         """The speed of the latest sample's velocity estimate (a fresh sample exists)."""
         return float(np.linalg.norm(self.telemetry.sample.state[6:9]))
 
-    def _check_rate(self, since: tuple[float, int]) -> None:
+    def _check_telemetry_rate(self, since: tuple[float, int]) -> None:
         """Samples per second since (time.monotonic(), seq): warn if far below the loop rate
         asked for."""
         since_s, first = since
@@ -745,7 +745,7 @@ class Flight:
         since = time.monotonic(), self.telemetry.sample.seq
         await self._before_take_off(self._until(lambda: self.loop.sent >= ticks))
         if not self.options.lockstep:  # in lockstep the loop's rate is the vehicle's
-            self._check_rate(since)
+            self._check_telemetry_rate(since)
         elif self.loop.vehicle_skipped_ticks > self.loop.sent / 2:
             raise FlightError(
                 "--lockstep: the vehicle's clock runs without waiting for our setpoints (it is "

@@ -17,7 +17,6 @@ class FlightOptions:
     heartbeat_timeout_s: float = 10.0
     telemetry_delay_ms: float | None = None  # None: measured with TIMESYNC
     lockstep: bool = False
-    controller: str = "mpc"
     trajectory: str = "hover"
     duration: float | None = None  # s in the pattern; None: its own
     takeoff_altitude_m: float = TAKEOFF_ALTITUDE_M

@@ -35,7 +35,8 @@ TIMED_TICKS = 300
 # refuse 150 Hz, 6 %, would refuse 100 Hz under the load of two test workers).  Half the
 # period is what the tick may take and still leave the loop its own half.
 TICK_SHARE_MAX = 0.5
-FALLBACK_SHARE_MAX = 0.01  # of the timed ticks, solves past the time limit a rate may cost
+FALLBACK_SHARE_MAX = 0.01  # of the timed ticks, solves fallen back to the LQR (past their time
+# limit, or short of the rotor limits) a rate may cost
 
 
 class RateError(ValueError):
@@ -44,7 +45,7 @@ class RateError(ValueError):
 
 @dataclass(frozen=True)
 class TickCost:
-    """The tick timed at a rate: its CPU time p50 and p99 (ms), and its time-limit fallbacks."""
+    """The tick timed at a rate: its CPU time p50 and p99 (ms), and its fallbacks to the LQR."""
 
     rate_hz: float
     p50_ms: float
@@ -85,7 +86,7 @@ def check_rate(vehicle: Vehicle, config: ControllerConfig) -> TickCost:
         return cost
     period_ms = 1e3 / config.rate_hz
     if cost.fallbacks > FALLBACK_SHARE_MAX * cost.ticks:
-        why = f"{cost.fallbacks} of {cost.ticks} solves ran past the time limit"
+        why = f"{cost.fallbacks} of {cost.ticks} solves fell back to the LQR"
     else:
         why = (
             f"a tick takes {cost.p99_ms:.2f} ms of CPU (p99 of {cost.ticks} timed here), over "

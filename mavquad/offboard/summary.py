@@ -11,12 +11,21 @@ from pathlib import Path
 from mavquad.analysis.flightlog import read_csv
 from mavquad.analysis.metrics import flight_metrics, percentile_stats
 from mavquad.analysis.report import report
+from mavquad.offboard.rate_check import TICK_SHARE_MAX
 
 LOOP_PERCENTILES = (50, 99, 99.9)  # of tick lateness, work and latency in summary.json
 
 
 def _finite_or_none(value: float | None) -> float | None:
     return value if value is not None and math.isfinite(value) else None
+
+
+def _tick_check(cost) -> dict | None:
+    """The tick timed before take-off and the verdict flown on (the share it was judged
+    against with it: a later threshold must not re-judge an old flight); None in lockstep."""
+    if cost is None:
+        return None
+    return {**asdict(cost), "fits": cost.fits, "tick_share_max": TICK_SHARE_MAX}
 
 
 def _settings(config) -> dict:
@@ -39,14 +48,14 @@ def summarize(flight, log_dir: Path) -> str:
     flown_s = float(log["t"][-1]) + loop.period_s
     summary = {
         "trajectory": options.trajectory,
-        "controller": options.controller,
+        "controller": loop.config.controller,
         "output": flight.output_name,
         "autopilot": flight.autopilot.name,
         "lockstep": options.lockstep,
         "rate_hz": loop.config.rate_hz,
         "controller_settings": _settings(loop.config),
         # the tick timed before take-off (`mavquad.offboard.rate_check`; None in lockstep)
-        "tick_check": None if flight.tick_cost is None else asdict(flight.tick_cost),
+        "tick_check": _tick_check(flight.tick_cost),
         **asdict(stats),
         "deadline_share": stats.on_time_share,
         "flown_s": flown_s,
@@ -74,7 +83,7 @@ def summarize(flight, log_dir: Path) -> str:
         "ground_z_ned": ground_z_ned,  # references below it are left out of the errors
     }
     lines = [
-        f"flew {options.trajectory} with {options.controller} over {flight.output_name} "
+        f"flew {options.trajectory} with {loop.config.controller} over {flight.output_name} "
         f"({flight.autopilot.name}, {loop.config.rate_hz:g} Hz"
         f"{', lockstep' if options.lockstep else ''}): {flown_s:.1f} s in {wall_s:.1f} s, "
         f"{stats.ticks} ticks, {stats.missed_deadlines} missed deadlines "

@@ -1,5 +1,6 @@
-"""One campaign flight in process: the spec and the drawn parameters become an experiment
-`Run` (the same tick as `mavquad experiment`), flown with the guard on, summed up as one flat row.
+"""One campaign flight: the spec and the drawn parameters become an experiment `Run` (the same
+tick as `mavquad experiment`), flown in process with the guard on (or, with --over-mavlink, a
+`mavquad-sitl` + `mavquad fly` pair: `over_mavlink`), summed up as one flat row.
 
 Telemetry delay is the runner's measurement delay (compensated by the estimator, as `mavquad
 fly` does); loss drops telemetry samples at random, the tick predicting through the gaps.

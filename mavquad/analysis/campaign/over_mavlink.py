@@ -23,6 +23,7 @@ from mavquad.analysis.experiments import STEADY_LAST_S
 from mavquad.analysis.flightlog import read_csv
 from mavquad.analysis.metrics import flight_metrics, steady_state_error_m
 from mavquad.loopback import fly_command, free_udp_port, sitl_command, sitl_links, spawn, stop
+from mavquad.offboard.errors import EXIT_GUARD
 
 # what a draw may vary over MAVLink; the others must stay at their defaults
 DRAWN = (
@@ -36,7 +37,6 @@ DRAWN = (
     "heading_deg",
 )
 DRYDEN_ALTITUDE_M = 2.0  # as in process
-EXIT_GUARD = 3  # `mavquad fly`'s exit status when the guard tripped
 
 
 def check(spec) -> list[str]:
@@ -161,6 +161,12 @@ def _outcome(spec, done, flight: Path, p: dict) -> tuple[dict, dict | None, dict
         metrics["wall_s"] = summary["wall_s"]
     if done.returncode == 0:
         return {"status": "ok", "reason": None}, pattern, metrics
-    status = "failed" if done.returncode == EXIT_GUARD else "error"
     reason = summary.get("outcome_reason") or f"mavquad fly exited {done.returncode}"
-    return {"status": status, "reason": reason}, pattern, metrics
+    if done.returncode != EXIT_GUARD:
+        return {"status": "error", "reason": reason}, pattern, metrics
+    # worded as in process (`campaign.flight.fly_one`), so both modes' reasons group alike
+    return (
+        {"status": "failed", "reason": "guard: " + reason.removeprefix("guard tripped: ")},
+        pattern,
+        metrics,
+    )

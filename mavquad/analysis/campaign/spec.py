@@ -20,8 +20,9 @@ TRAJECTORIES = ("hover", "helix", "step", "line")
 # "default": the controllers' own Kalman filter; "noise": the noise experiment's (pose only,
 # told the paper's sensor noise, estimating the force more slowly to match)
 FILTERS = ("default", "noise")
-# the plant flown in process: mavquad's own physics, or RotorPy's Multirotor (its `rotorpy_vehicle`,
-# flown with the vehicle file derived from it unless `vehicle` names another)
+# the plant: mavquad's own physics, or RotorPy's Multirotor (its `rotorpy_vehicle`, flown with the
+# vehicle file derived from it unless `vehicle` names another), in process or as the SITL's
+# physics over MAVLink
 PLANTS = ("builtin", "rotorpy")
 # every quantity a flight can draw, with the value it has when the spec does not name it
 QUANTITIES = {
