@@ -202,7 +202,7 @@ def test_phases_named_and_safe_ticks_marked():
 def test_3d_markers_are_named():
     fig = path3d_figure({"mpc": synthetic_log(), "lqr": synthetic_log(lag_s=1.0)}, "step")
     try:
-        legend = [text.get_text() for text in fig.axes[0].get_legend().get_texts()]
+        legend = [text.get_text() for text in fig.legends[0].get_texts()]
     finally:
         plt.close(fig)
     assert legend == ["mpc", "start", "lqr", "reference", "final setpoint"]
@@ -246,3 +246,16 @@ def test_a_reference_below_the_ground_is_shaded_and_left_out_of_the_error_rows()
     below = log["t"] > 15.0
     assert np.isnan(norm[below]).all() and np.isfinite(norm[~below]).all()
     assert any(label.startswith("reference below the ground") for label in labels)
+
+
+def test_the_3d_legend_of_many_flights_sits_beside_the_axes():
+    """The heading experiment overlays 30 flights: their legend must not cover the path."""
+    logs = {f"flight {i}": synthetic_log(200) for i in range(30)}
+    fig = path3d_figure(logs, None)
+    try:
+        fig.canvas.draw()
+        legend = fig.legends[0].get_window_extent()
+        axes = fig.axes[0].get_window_extent()
+    finally:
+        plt.close(fig)
+    assert legend.x0 >= axes.x1 - 1.0  # right of the axes, not over them

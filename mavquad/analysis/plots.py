@@ -14,6 +14,7 @@ to show is not written.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -309,7 +310,7 @@ def path3d_figure(logs: Logs, title: str | None) -> plt.Figure | None:
     each flight and the reference's final setpoint are marked and named in the legend."""
     if _first_with(logs, "x", "y", "z") is None:
         return None
-    fig = plt.figure(figsize=(7.0, 6.0))
+    fig = plt.figure(figsize=(7.0 + 2.5 * math.ceil(len(logs) / 20), 6.0), layout="constrained")
     ax = fig.add_subplot(projection="3d")
     for i, (name, log) in enumerate(logs.items()):
         if all(c in log for c in ("x", "y", "z")):
@@ -334,7 +335,8 @@ def path3d_figure(logs: Logs, title: str | None) -> plt.Figure | None:
     ax.set_xlabel("x (m, north)")
     ax.set_ylabel("y (m, east)")
     ax.set_zlabel("altitude (m, up)")
-    ax.legend(loc="upper left", fontsize="small")
+    # beside the axes, not on them: the heading experiment overlays 30 flights
+    fig.legend(loc="outside right upper", fontsize="small", ncols=math.ceil(len(logs) / 20))
     if title:
         ax.set_title(title)
     return fig
