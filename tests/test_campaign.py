@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mavquad.analysis.campaign import over_mavlink
@@ -19,6 +20,7 @@ from mavquad.analysis.campaign.draws import draw_parameters
 from mavquad.analysis.campaign.flight import TIMING_COLUMNS, fly_one
 from mavquad.analysis.campaign.runner import CampaignError, read_rows, run_campaign
 from mavquad.analysis.campaign.spec import Draw, SpecError, load_spec
+from mavquad.analysis.campaign.summary import conditions
 
 distributed = pytest.importorskip("distributed")
 
@@ -277,6 +279,14 @@ def test_resume_flies_only_what_is_missing(serial, tiny, tmp_path):
     other = dataclasses.replace(tiny, seed=tiny.seed + 1)
     with pytest.raises(CampaignError, match="different campaign"):
         run_campaign(other, tmp_path, workers=0, resume=True, say=lambda line: None)
+    # written before a spec field existed: the same campaign, flown with that field's default
+    marker = tmp_path / "campaign.json"
+    older = {k: v for k, v in json.loads(marker.read_text()).items() if k != "rotorpy_vehicle"}
+    marker.write_text(json.dumps(older))
+    assert run_campaign(tiny, tmp_path, workers=0, resume=True, say=lambda line: None) == 0
+    marker.write_text(json.dumps(older | {"plant": "rotorpy"}))  # a field that differs does not
+    with pytest.raises(CampaignError, match="different campaign"):
+        run_campaign(tiny, tmp_path, workers=0, resume=True, say=lambda line: None)
 
 
 def test_a_rotorpy_campaign_flies_rotorpys_multirotor_on_the_same_draws(tiny):
@@ -336,3 +346,15 @@ def test_over_mavlink_a_quantity_the_sitl_cannot_draw_is_refused_before_any_flig
     for line, name in zip(lines, ("offset_north_m", "delay_ticks", "loss_fraction"), strict=True):
         assert f"{name}: not drawn over MAVLink" in line
     assert not out.exists()
+
+
+def test_the_summary_says_what_held_and_failed_flights_drew(tiny):
+    """Held flights' mean, failed flights' mean and range, per controller and quantity."""
+    data = {
+        "controller": np.array(["mpc", "lqr"] * 3),
+        "status": np.array(["ok", "ok", "failed", "ok", "failed", "failed"]),
+        "wind_speed_mps": np.array([2.0, 2.0, 10.0, 10.0, 14.0, 14.0]),
+    }
+    drawn = conditions(data, tiny)["wind_speed_mps"]
+    assert drawn["mpc"] == {"held_mean": 2.0, "failed_mean": 12.0, "failed_range": [10.0, 14.0]}
+    assert drawn["lqr"] == {"held_mean": 6.0, "failed_mean": 14.0, "failed_range": [14.0, 14.0]}

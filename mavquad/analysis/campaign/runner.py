@@ -16,7 +16,7 @@ import time
 import traceback
 import uuid
 from collections.abc import Callable, Iterator
-from dataclasses import asdict
+from dataclasses import MISSING, asdict, fields
 from functools import partial
 from importlib.util import find_spec
 from pathlib import Path
@@ -69,6 +69,17 @@ def _identity(spec: Spec) -> dict:
     return {k: v for k, v in fields.items() if k not in NOT_IDENTITY}
 
 
+def _with_defaults(identity: dict) -> dict:
+    """A campaign's identity as written, with the spec fields added since at their defaults
+    (a campaign flown before a field existed flew what its default means)."""
+    defaults = {
+        f.name: json.loads(json.dumps(f.default, default=str))
+        for f in fields(Spec)
+        if f.default is not MISSING and f.name not in NOT_IDENTITY
+    }
+    return defaults | identity
+
+
 def _prepare(out_dir: Path, spec: Spec, resume: bool) -> list[int]:
     """Check the out folder against the spec; return the indices still to fly."""
     marker = out_dir / "campaign.json"
@@ -77,7 +88,7 @@ def _prepare(out_dir: Path, spec: Spec, resume: bool) -> list[int]:
             raise CampaignError(
                 f"{out_dir} already holds a campaign: pass --resume or another --out"
             )
-        if json.loads(marker.read_text()) != _identity(spec):
+        if _with_defaults(json.loads(marker.read_text())) != _identity(spec):
             raise CampaignError(f"{out_dir} holds a different campaign (spec or seed differ)")
     out_dir.mkdir(parents=True, exist_ok=True)
     marker.write_text(json.dumps(_identity(spec), indent=2))

@@ -111,6 +111,29 @@ def paired(data: dict, a: str = "mpc", b: str = "lqr") -> dict | None:
     }
 
 
+def conditions(data: dict, spec: Spec) -> dict:
+    """What the held and the failed flights drew, per controller and drawn quantity: the held
+    ones' mean, the failed ones' mean and range (where each controller stops holding)."""
+    result = {}
+    for name in spec.draws:
+        if name not in data:
+            continue
+        result[name] = {}
+        for controller in spec.controllers:
+            mine = data["controller"] == controller
+            values = data[name][mine].astype(float)
+            held = data["status"][mine] == "ok"
+            failed = data["status"][mine] == "failed"
+            result[name][controller] = {
+                "held_mean": float(values[held].mean()) if held.any() else None,
+                "failed_mean": float(values[failed].mean()) if failed.any() else None,
+                "failed_range": [float(values[failed].min()), float(values[failed].max())]
+                if failed.any()
+                else None,
+            }
+    return result
+
+
 def worst_flights(data: dict, spec: Spec, out_dir: Path) -> list[dict]:
     """The spec.worst worst flights per controller (failures first, then by RMSE), each with
     the command that flies it again alone and plots it."""
@@ -185,6 +208,27 @@ def markdown(summary: dict) -> str:
             "|---|---|---|",
         ]
         lines += [f"| {c} | {r} | {n} |" for c, r, n in reasons]
+    if summary["conditions"]:
+        controllers = list(summary["controllers"])
+        lines += [
+            "",
+            "What the flights drew, held against failed (failed: mean [min, max]):",
+            "",
+            "| drawn | " + " | ".join(f"{c} held | {c} failed" for c in controllers) + " |",
+            "|---|" + "---|---|" * len(controllers),
+        ]
+        for name, by_controller in summary["conditions"].items():
+            cells = []
+            for c in controllers:
+                row = by_controller[c]
+                spread = row["failed_range"]
+                failed = (
+                    f"{_fmt(row['failed_mean'])} [{_fmt(spread[0])}, {_fmt(spread[1])}]"
+                    if spread
+                    else "-"
+                )
+                cells += [_fmt(row["held_mean"]), failed]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
     if summary["worst"]:
         lines += ["", "Worst flights (replay one alone, with its plots):", ""]
         lines += [
@@ -275,6 +319,7 @@ def summarize(out_dir: str | Path, spec: Spec) -> tuple[dict, str]:
         "draws": len(set(data["index"].tolist())),
         "controllers": {c: controller_stats(data, c) for c in spec.controllers},
         "paired": paired(data),
+        "conditions": conditions(data, spec),
         "worst": worst_flights(data, spec, out_dir),
     }
     text = markdown(summary)
