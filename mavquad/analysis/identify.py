@@ -49,16 +49,11 @@ from scipy.signal import lfilter
 from mavquad.analysis.flightlog import read_csv
 from mavquad.core.mixer import Mixer
 from mavquad.core.vehicle import GRAVITY_MPS2, Vehicle, vehicle_from_mapping
-from mavquad.estimation.hover_thrust import MIN_STEADY_S
 
 AXES = ("roll", "pitch", "yaw")
 NEEDED_COLUMNS = ("t", "z", "vz", "roll", "pitch", "p", "q", "r", "thrust_n", "m1", "m2")
 NEEDED_COLUMNS += ("m3", "m4", "force_z_hat", "safe")
-AIRBORNE_MIN_S = 1.0  # fewer airborne seconds are no flight to identify from
-# fewer steady seconds are no hover to average: as many as the in-flight learner needs (PX4 SIH
-# flown with the default file, rocking up to 39 deg: 0.8 s steady, 0.4908 identified where
-# SIH's is 0.4903; with the looser steadiness of the learner, 0.508)
-HOVER_MIN_S = MIN_STEADY_S
+HOVER_MIN_S = 1.0  # fewer steady (or airborne) seconds are no hover to average
 HOVER_VZ_MPS = 0.05  # steady: vertical speed below this,
 HOVER_TILT_RAD = math.radians(10.0)  # level within this (PX4 SIH hovers at 5.7 deg median tilt,
 # with its own file: within 3 deg it held 26 ticks of a 6 s hover at 50 Hz, within 10: 122),
@@ -217,8 +212,8 @@ def _vehicle_clock(
 def _airborne(height_m: np.ndarray, dt: float) -> slice:
     """The ticks from the first to the last more than AIRBORNE_M above the start height."""
     airborne = np.flatnonzero(height_m > AIRBORNE_M)
-    if len(airborne) * dt < AIRBORNE_MIN_S:
-        raise IdentifyError(f"less than {AIRBORNE_MIN_S:g} s airborne: nothing to identify from")
+    if len(airborne) * dt < HOVER_MIN_S:
+        raise IdentifyError("less than 1 s airborne: nothing to identify from")
     return slice(airborne[0], airborne[-1] + 1)
 
 
