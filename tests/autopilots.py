@@ -263,23 +263,6 @@ def take_off_own(sitl: AutopilotSitl) -> float:
         client.close()
 
 
-def altitude_band_m(sitl: AutopilotSitl, seconds: float) -> tuple[float, float]:
-    """The lowest and highest altitude (m) of the autopilot's LOCAL_POSITION_NED over the
-    next seconds: its own hover wanders (PX4 SIH's AUTO.LOITER: 2.52-2.79 m over 12 s after
-    its take-off, on a period of seconds; ArduPilot's GUIDED within centimetres)."""
-    client = observe(sitl)
-    try:
-        altitudes = [
-            -m.z
-            for m in client.collect(seconds)
-            if m.get_type() == "LOCAL_POSITION_NED" and m.get_srcSystem() == sitl.kind.system_id
-        ]
-        assert altitudes, f"no LOCAL_POSITION_NED in {seconds:g} s"
-        return min(altitudes), max(altitudes)
-    finally:
-        client.close()
-
-
 def altitude_now_m(sitl: AutopilotSitl) -> float:
     """The altitude (m) of the autopilot's next LOCAL_POSITION_NED."""
     client = observe(sitl)
@@ -367,26 +350,59 @@ def tlog_altitudes_m(tlog: Path, kind: Kind) -> list[float]:
 
 
 MAX_DROP_M = 0.3  # issue 14's bound on the altitude lost in a take-over
-HOVER_BAND_S = 6.0  # the autopilot's own hover watched before the refused flight
 TAKEOVER_TIMEOUT_S = 240.0  # for each of the two flights (readiness after a landing: 5-15 s)
+OURS = 191  # mavquad fly's component id (MAV_COMP_ID_ONBOARD_COMPUTER) in a tlog
+# what would move a vehicle: setpoints, and the commands that switch its mode, arm or disarm
+# it, take it off or land it
+SETPOINTS = {"SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED", "SET_ACTUATOR_CONTROL_TARGET"}
+MOVING_COMMANDS = {
+    mavlink2.MAV_CMD_DO_SET_MODE,
+    mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
+    mavlink2.MAV_CMD_NAV_TAKEOFF,
+    mavlink2.MAV_CMD_NAV_LAND,
+}
+
+
+def tlog_sent_moving(tlog: Path) -> list[str]:
+    """What mavquad sent in a flight's tlog that would move the vehicle (SETPOINTS,
+    MOVING_COMMANDS), by message name or command id."""
+    log = mavutil.mavlink_connection(str(tlog))
+    sent = []
+    while (msg := log.recv_match()) is not None:
+        if msg.get_srcComponent() != OURS:
+            continue
+        if msg.get_type() in SETPOINTS:
+            sent.append(msg.get_type())
+        elif msg.get_type() == "COMMAND_LONG" and msg.command in MOVING_COMMANDS:
+            sent.append(f"COMMAND_LONG {msg.command}")
+    log.close()
+    return sent
 
 
 def refused_then_taken_over(sitl: AutopilotSitl, tmp_path: Path) -> tuple[float, dict, str]:
     """The vehicle hovering under the autopilot (after `take_off_own`): `--takeover refuse`
-    exits 1 and leaves its altitude within the hover band watched HOVER_BAND_S before
-    (+-0.1 m); then the helix taken over and handed back with --end hold, exit 0.  The
+    exits 1 having sent nothing that moves it (no setpoint, no mode, arming, take-off or
+    landing command), and it is still armed in the mode it hovered in, over 1 m up (its own
+    hover wanders: PX4 SIH's AUTO.LOITER by 0.3 m within seconds, so its altitude says little
+    of ours); then the helix taken over and handed back with --end hold, exit 0.  The
     altitude the take-over lost (m), its summary.json and its stderr."""
-    low_m, high_m = altitude_band_m(sitl, HOVER_BAND_S)
-    code, _, err = finish(
-        fly(sitl, tmp_path / "refused", "--takeover", "refuse"), TAKEOVER_TIMEOUT_S
-    )
+    client = observe(sitl)
+    try:
+        mode = heartbeat(client, sitl.kind).custom_mode
+    finally:
+        client.close()
+    refusing = fly(sitl, tmp_path / "refused", "--takeover", "refuse")
+    code, _, err = finish(refusing, TAKEOVER_TIMEOUT_S)
     assert code == 1, err
     assert "--takeover refuse leaves it to the autopilot as it is" in err
-    # the refused flight's altitudes (it may refuse before its first position) and the hover's
-    # after it, all within the autopilot's own hover band, taken before
-    refused = tlog_altitudes_m(tmp_path / "refused" / "flight.tlog", sitl.kind)
-    refused.append(altitude_now_m(sitl))
-    assert low_m - 0.1 < min(refused) and max(refused) < high_m + 0.1
+    assert tlog_sent_moving(tmp_path / "refused" / "flight.tlog") == []
+    client = observe(sitl)
+    try:
+        after = heartbeat(client, sitl.kind)
+    finally:
+        client.close()
+    assert after.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED and after.custom_mode == mode
+    assert altitude_now_m(sitl) > 1.0
     log_dir = tmp_path / "taken"
     helix = ("--trajectory", "helix", "--duration", "8", "--end", "hold")
     code, _, err = finish(fly(sitl, log_dir, *helix), TAKEOVER_TIMEOUT_S)
