@@ -379,6 +379,15 @@ def tlog_sent_moving(tlog: Path) -> list[str]:
     return sent
 
 
+def _heartbeat_now(sitl: AutopilotSitl):
+    """The autopilot's next HEARTBEAT, on a link of its own."""
+    client = observe(sitl)
+    try:
+        return heartbeat(client, sitl.kind)
+    finally:
+        client.close()
+
+
 def refused_then_taken_over(sitl: AutopilotSitl, tmp_path: Path) -> tuple[float, dict, str]:
     """The vehicle hovering under the autopilot (after `take_off_own`): `--takeover refuse`
     exits 1 having sent nothing that moves it (no setpoint, no mode, arming, take-off or
@@ -386,21 +395,13 @@ def refused_then_taken_over(sitl: AutopilotSitl, tmp_path: Path) -> tuple[float,
     hover wanders: PX4 SIH's AUTO.LOITER by 0.3 m within seconds, so its altitude says little
     of ours); then the helix taken over and handed back with --end hold, exit 0.  The
     altitude the take-over lost (m), its summary.json and its stderr."""
-    client = observe(sitl)
-    try:
-        mode = heartbeat(client, sitl.kind).custom_mode
-    finally:
-        client.close()
+    mode = _heartbeat_now(sitl).custom_mode
     refusing = fly(sitl, tmp_path / "refused", "--takeover", "refuse")
     code, _, err = finish(refusing, TAKEOVER_TIMEOUT_S)
     assert code == 1, err
     assert "--takeover refuse leaves it to the autopilot as it is" in err
     assert tlog_sent_moving(tmp_path / "refused" / "flight.tlog") == []
-    client = observe(sitl)
-    try:
-        after = heartbeat(client, sitl.kind)
-    finally:
-        client.close()
+    after = _heartbeat_now(sitl)
     assert after.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED and after.custom_mode == mode
     assert altitude_now_m(sitl) > 1.0
     log_dir = tmp_path / "taken"

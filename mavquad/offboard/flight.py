@@ -741,8 +741,8 @@ class Flight:
         (its estimate may have reset or jumped since the handshake).  The estimator restarts
         there, so the time on the ground winds nothing up.  A signal meanwhile lands once
         airborne."""
-        ticks = math.ceil(PRESTREAM_S * self.config.rate_hz)
         since = time.monotonic(), self.telemetry.sample.seq
+        ticks = self._prestream_ticks
         await self._before_take_off(self._until(lambda: self.loop.sent >= ticks))
         if not self.options.lockstep:  # in lockstep the loop's rate is the vehicle's
             self._check_telemetry_rate(since)
@@ -788,7 +788,7 @@ class Flight:
         self.mission = self._mission(self.telemetry.sample.state[5])
         loop.replan(self.mission)  # built now: building it holds the event loop
         self.liftoff_s = 0.0
-        ticks = math.ceil(PRESTREAM_S * self.config.rate_hz)
+        ticks = self._prestream_ticks
         first = loop.sent
         await self._before_take_off(self._until(lambda: loop.sent - first >= ticks))
         await self._set_mode()
@@ -1095,12 +1095,16 @@ class Flight:
             self.loop.stop()
         self.landed_by = await self._ladder().hand_back(hold)
 
+    @property
+    def _prestream_ticks(self) -> int:
+        """The setpoints streamed for PRESTREAM_S before a switch to the offboard mode."""
+        return math.ceil(PRESTREAM_S * self.config.rate_hz)
+
     def _ladder(self) -> HandBack:
         """The hand-back ladder for the vehicle as it is now (its status line phase shown)."""
         own = None
         if self.loop is not None:
-            ticks = math.ceil(PRESTREAM_S * self.config.rate_hz)
-            own = OwnLanding(self.loop, self._start_loop, self._set_mode, ticks)
+            own = OwnLanding(self.loop, self._start_loop, self._set_mode, self._prestream_ticks)
         self.ladder = HandBack(
             self, self.client, self.telemetry, self.autopilot, self.states, self.home[2], own
         )
