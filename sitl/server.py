@@ -269,6 +269,9 @@ class SitlServer:
             self._send_tick()
             if time.monotonic() - deadline < MAX_LAG_S:
                 self._tick_wall = deadline  # keep the real-time cadence through short stalls
+            # let the links be read between ticks: a plant slower than real time catches up
+            # tick after tick, and would otherwise leave commands unanswered for seconds
+            await asyncio.sleep(0)
 
     def controller_heard(self) -> None:
         """An onboard controller's HEARTBEAT came (lockstep waits for a live one)."""

@@ -226,8 +226,9 @@ def test_bad_plant_flags_end_with_one_line(flags, message):
 
 # Alone: beside another test worker on two cores its SITL has failed safe ("setpoint stream
 # lost") right after arming, in two of two fresh-clone runs of make test, before any controller
-# ran, and passed alone each time: the lockstep SITL's clock still runs free under load
-# somewhere that the heartbeat watch (sitl/server.py CONTROLLER_ALIVE_S) does not cover.
+# ran, and passed alone each time. Alone, it once went unanswered at arming: a lockstep SITL
+# running free behind real time (RotorPy: 3.6 ms of CPU a 10 ms tick) read its links only every
+# MAX_LAG_S (fixed; tests/test_sitl_daemon.py checks it). The SITL's log is in the failure.
 @pytest.mark.alone
 def test_step_over_mavlink_on_rotorpys_px4_quad_lockstep(tmp_path):
     """The paper's step, MPC, RotorPy's PX4 SIH quad flown with its own vehicle file."""
@@ -266,7 +267,8 @@ def test_step_over_mavlink_on_rotorpys_px4_quad_lockstep(tmp_path):
     finally:
         sitl_rc = stop(sitl)
         log.close()
-    assert done.returncode == 0, done.stderr[-2000:]  # took off, flew, landed, disarmed
+    # took off, flew, landed, disarmed
+    assert done.returncode == 0, done.stderr[-2000:] + log_path.read_text()[-3000:]
     assert sitl_rc == 0
     assert "plant: RotorPy px4_sihsim_quadx" in log_path.read_text()
     summary = json.loads((tmp_path / "summary.json").read_text())
