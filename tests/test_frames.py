@@ -163,11 +163,11 @@ def test_attitude_and_thrust_signs():
 def test_rk4_step_is_the_fourth_order_taylor_step():
     """On dx/dt = -x one RK4 step is 1 - h + h²/2 - h³/6 + h⁴/24 times x, exactly."""
     h = 0.1
-    step = rk4_step(lambda x: [-v for v in x], [1.0, 2.0], h)
+    step = rk4_step(lambda x, _: [-v for v in x], [1.0, 2.0], h)
     factor = 1 - h + h**2 / 2 - h**3 / 6 + h**4 / 24
     np.testing.assert_allclose(step, [factor, 2 * factor], rtol=1e-15)
     # a rate that depends on the stage: dx/dt = (1, x0²) from (0, 0) integrates x0³/3 exactly
-    assert rk4_step(lambda x: [1.0, x[0] ** 2], [0.0, 0.0], 0.5)[1] == 0.5**3 / 3
+    assert rk4_step(lambda x, _: [1.0, x[0] ** 2], [0.0, 0.0], 0.5)[1] == 0.5**3 / 3
 
 
 def _hover_mixer():

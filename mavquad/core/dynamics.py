@@ -57,19 +57,20 @@ def derivative(state, wrench, force_ned, mass_kg, inertia_kg_m2) -> list[float]:
 
 
 def rk4_step(rates, x, h: float) -> list[float]:
-    """x one classical Runge-Kutta step of h seconds on, for dx/dt = rates(x).
+    """x one classical Runge-Kutta step of h seconds on, for dx/dt = rates(x, share).
 
-    x and rates(x) are flat sequences of floats (lists, or 1-D arrays); the result is a list.
-    Plain floats, because the plant takes 1000 of these steps per simulated second.
+    share is the stage's time as a share of the step (0, 0.5, 0.5, 1), for inputs that change
+    over it.  x and rates(...) are flat sequences of floats (lists, or 1-D arrays); the result
+    is a list.  Plain floats, because the plant takes 1000 of these steps per simulated second
+    (and zips not strict: rates returns x's length, and strict costs a quarter of the step).
     """
-    k1 = rates(x)
-    k2 = rates([a + 0.5 * h * b for a, b in zip(x, k1, strict=True)])
-    k3 = rates([a + 0.5 * h * b for a, b in zip(x, k2, strict=True)])
-    k4 = rates([a + h * b for a, b in zip(x, k3, strict=True)])
+    half = 0.5 * h
+    k1 = rates(x, 0.0)
+    k2 = rates([a + half * b for a, b in zip(x, k1)], 0.5)  # noqa: B905
+    k3 = rates([a + half * b for a, b in zip(x, k2)], 0.5)  # noqa: B905
+    k4 = rates([a + h * b for a, b in zip(x, k3)], 1.0)  # noqa: B905
     s = h / 6.0
-    return [
-        a + s * (b + 2.0 * c + 2.0 * d + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4, strict=True)
-    ]
+    return [a + s * (b + 2.0 * (c + d) + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4)]  # noqa: B905
 
 
 def hover_wrench(vehicle: Vehicle) -> np.ndarray:

@@ -1,11 +1,12 @@
 """The plant: rigid body, rotors with first-order lag and saturation, drag, wind and ground.
 
 Integrated with classical RK4 at a fixed physics step (1 kHz by default), independent of how
-often the controller commands it.  The rigid-body equations are `mavquad.core.dynamics.derivative`
-(the same ones the controller linearizes); this module adds what the controller does not model
-exactly: rotor speed dynamics, ω² thrust and drag torque, quadratic air drag on airspeed, wind
-and ground contact.
-"""
+often the controller commands it.  The rigid-body equations are
+`mavquad.core.dynamics.derivative` (the same ones the controller linearizes); this module adds
+what the controller does not model exactly: rotor speed dynamics, ω² thrust and drag torque,
+quadratic air drag on airspeed, wind and ground contact.  The rotor speeds' first-order lag
+toward a command held over the step is solved exactly (it is linear), so RK4 integrates the
+rigid body alone, under the rotors' wrench at the start, middle and end of the step."""
 
 from __future__ import annotations
 
@@ -31,6 +32,9 @@ class Plant:
     ):
         if physics_dt_s <= 0:
             raise ValueError(f"physics_dt_s must be > 0, got {physics_dt_s}")
+        # the share of a rotor's speed error left halfway through a step and at its end
+        tau_m = vehicle.motor_time_constant_s
+        self._lag_left = (math.exp(-0.5 * physics_dt_s / tau_m), math.exp(-physics_dt_s / tau_m))
         self.vehicle = vehicle
         self.wind = wind
         self.physics_dt_s = physics_dt_s
@@ -43,7 +47,6 @@ class Plant:
         self._k_thrust = vehicle.k_thrust
         self._w_min = vehicle.motor_speed_min_radps
         self._w_max = vehicle.motor_speed_max_radps
-        self._tau_m = vehicle.motor_time_constant_s
         self._mix = tuple(tuple(float(v) for v in row) for row in mixer_matrix(vehicle))
         hover = math.sqrt(vehicle.weight_n / 4.0 / vehicle.k_thrust)
         on_ground = self.x[2] >= ground_z_ned_m
@@ -81,26 +84,31 @@ class Plant:
         """Integrate forward by duration_s in whole physics steps (rounded to the nearest)."""
         steps = max(1, round(duration_s / self.physics_dt_s))
         for _ in range(steps):
-            self._step(self.physics_dt_s)
+            self._step()
 
-    def _rates(self, xw, wind) -> list[float]:
-        """Derivative of (rigid body, rotor speeds), one flat list, for the RK4 step."""
-        x, w = xw[:NX], xw[NX:]
+    def _body_rates(self, x, wrench, wind) -> list[float]:
+        """Derivative of the rigid body under a rotor wrench, with air drag on airspeed."""
         air = (x[6] - wind[0], x[7] - wind[1], x[8] - wind[2])
-        speed = math.sqrt(air[0] * air[0] + air[1] * air[1] + air[2] * air[2])
-        c = -self._drag * speed
-        dx = derivative(
-            x, self.wrench(w), (c * air[0], c * air[1], c * air[2]), self._mass, self._inertia
-        )
-        tau = self._tau_m
-        dw = [(wc - wi) / tau for wc, wi in zip(self.rotor_speed_command_radps, w, strict=True)]
-        return dx + dw
+        c = -self._drag * math.sqrt(air[0] * air[0] + air[1] * air[1] + air[2] * air[2])
+        drag = (c * air[0], c * air[1], c * air[2])
+        return derivative(x, wrench, drag, self._mass, self._inertia)
 
-    def _step(self, h: float) -> None:
+    def _step(self) -> None:
+        """One physics step: the rotors' exact lag, RK4 on the rigid body under their wrench."""
         wind = self.wind_ned()
-        xw = rk4_step(lambda s: self._rates(s, wind), self.x + self.rotor_speed_radps, h)
-        self.x, self.rotor_speed_radps = xw[:NX], xw[NX:]
-        self.t_s += h
+        start, command = self.rotor_speed_radps, self.rotor_speed_command_radps
+        half, end = (
+            [c + (w - c) * left for w, c in zip(start, command, strict=True)]
+            for left in self._lag_left
+        )
+        wrenches = {0.0: self.wrench(start), 0.5: self.wrench(half), 1.0: self.wrench(end)}
+        self.x = rk4_step(
+            lambda x, share: self._body_rates(x, wrenches[share], wind),
+            self.x,
+            self.physics_dt_s,
+        )
+        self.rotor_speed_radps = end
+        self.t_s += self.physics_dt_s
         self._ground_contact()
 
     def _ground_contact(self) -> None:
