@@ -51,6 +51,8 @@ class _Propagator:
         self.inertia = vehicle.inertia_kg_m2
         self._lag = slice(NX, model.nx)
         self._initial_wrench = initial_wrench
+        if model.motor_lag:  # the rotor lag's own block of the model, taken out once
+            self._lag_a, self._lag_b = model.a[self._lag, self._lag], model.b[self._lag]
 
     def _start_at(self, x: np.ndarray, state: np.ndarray) -> None:
         """x (the model state) at a measured state, the rotors delivering the initial wrench."""
@@ -64,13 +66,17 @@ class _Propagator:
         x = x.copy()
         if model.motor_lag:
             delivered = x[lag].copy()
-            x[lag] = model.a[lag, lag] @ delivered + model.b[lag] @ wrench_command
+            x[lag] = self._lag_a @ delivered + self._lag_b @ wrench_command
             delivered = 0.5 * (delivered + x[lag])
         else:
             delivered = wrench_command
+        # on Python floats: NumPy scalars would make each of RK4's steps several times slower
         mass, inertia = self.mass_kg, self.inertia
+        delivered, force = list(map(float, delivered)), list(map(float, force_ned))
         x[:NX] = rk4_step(
-            lambda s: derivative(s, delivered, force_ned, mass, inertia), x[:NX], model.dt_s
+            lambda s, _: derivative(s, delivered, force, mass, inertia),
+            x[:NX].tolist(),
+            model.dt_s,
         )
         return x
 
@@ -104,7 +110,7 @@ class PassThroughEstimator(_Propagator):
         keep the last), given last tick's command."""
         if self.model.motor_lag:
             lag = self._lag
-            self.x[lag] = self.model.a[lag, lag] @ self.x[lag] + self.model.b[lag] @ wrench_command
+            self.x[lag] = self._lag_a @ self.x[lag] + self._lag_b @ wrench_command
         if measurement is not None:
             self.position_innovation_m = float(np.linalg.norm(measurement[:3] - self.x[:3]))
             self.x[:NX] = measurement
