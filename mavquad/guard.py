@@ -48,7 +48,7 @@ class Guard:
 
     def check_estimate(self, state, force_ned, innovation_m: float) -> str | None:
         """Before the controller: a non-finite estimate, or a measurement that jumped."""
-        if not (np.all(np.isfinite(state)) and np.all(np.isfinite(force_ned))):
+        if not (np.isfinite(state).all() and np.isfinite(force_ned).all()):
             return self._tripped("the state estimate is not finite")
         if innovation_m > self.limits.jump_m:
             return self._tripped(
@@ -60,7 +60,7 @@ class Guard:
     def check_flight(self, state, ref_state, output) -> str | None:
         """After the controller: its command, the tilt, the tracking error, the solver."""
         limits = self.limits
-        if not np.all(np.isfinite(output.wrench)):
+        if not np.isfinite(output.wrench).all():
             return self._tripped("the controller's command is not finite")
         tilt = tilt_rad(state[3], state[4])
         if tilt > self.tilt_trip_rad:
@@ -68,7 +68,7 @@ class Guard:
                 f"tilt {math.degrees(tilt):.0f} deg beyond {math.degrees(self.tilt_trip_rad):.0f}"
                 " deg (the tilt limit and its margin)"
             )
-        error_m = float(np.linalg.norm(state[:3] - ref_state[:3]))
+        error_m = math.hypot(*(state[:3] - ref_state[:3]).tolist())
         self._error_ticks = self._error_ticks + 1 if error_m > limits.position_error_m else 0
         if self._error_ticks > self._error_ticks_max:
             return self._tripped(

@@ -171,9 +171,8 @@ class MPCController:
         """How far the rotor thrusts a wrench needs lie outside the limits (0 when inside)."""
         mixer = self.mixer
         thrusts = mixer.rotor_thrusts(wrench)
-        return float(
-            max(0.0, np.max(thrusts - mixer.thrust_max_n), np.max(mixer.thrust_min_n - thrusts))
-        )
+        above = float(thrusts.max()) - mixer.thrust_max_n
+        return max(0.0, above, mixer.thrust_min_n - float(thrusts.min()))
 
     def _fallback(self, x, x_ref0, u_ref0) -> np.ndarray:
         """The last solved plan at this tick (errors from the reference, so it moves with it,

@@ -90,33 +90,35 @@ class CondensedQP:
             ]
         )
         self.tilt_rows = n * sides
+        # the bounds that no tick changes (slacks ≥ 0, the open side of each row), filled once
+        t = self.tilt_rows
+        self._open_lower = np.concatenate(
+            [np.zeros(self.nv + 2 * n), np.full(t, -DAQP_INF), np.zeros(t), np.full(n, -DAQP_INF)]
+        )
+        self._open_upper = np.concatenate(
+            [
+                np.zeros(self.nv),
+                np.full(2 * n, DAQP_INF),
+                np.zeros(t),
+                np.full(t, DAQP_INF),
+                np.zeros(n),
+            ]
+        )
 
     def linear_cost(self, error0: np.ndarray) -> np.ndarray:
         return self.linear_of_error0 @ error0 + self.linear_constant
 
     def bounds(self, data: TickData) -> tuple[np.ndarray, np.ndarray]:
         """(lower, upper) of the simple bounds (v, s) then the rows, ±DAQP_INF where open."""
-        n, t = self.problem.grid.stages, self.tilt_rows
+        nv, t = self.nv, self.tilt_rows
+        rows = self.variables  # where the rows' bounds begin
         tilt0 = self.tilt_of_error0 @ data.error0
-        floor0 = self.floor_of_error0 @ data.error0
-        lower = np.concatenate(
-            [
-                data.rotor_lower_n.ravel(),
-                np.zeros(2 * n),
-                np.full(t, -DAQP_INF),
-                data.tilt_lower_rad.ravel() - tilt0,
-                np.full(n, -DAQP_INF),
-            ]
-        )
-        upper = np.concatenate(
-            [
-                data.rotor_upper_n.ravel(),
-                np.full(2 * n, DAQP_INF),
-                data.tilt_upper_rad.ravel() - tilt0,
-                np.full(t, DAQP_INF),
-                data.floor_upper_m - floor0,
-            ]
-        )
+        lower, upper = self._open_lower.copy(), self._open_upper.copy()
+        lower[:nv] = data.rotor_lower_n.ravel()
+        upper[:nv] = data.rotor_upper_n.ravel()
+        upper[rows : rows + t] = data.tilt_upper_rad.ravel() - tilt0
+        lower[rows + t : rows + 2 * t] = data.tilt_lower_rad.ravel() - tilt0
+        upper[rows + 2 * t :] = data.floor_upper_m - self.floor_of_error0 @ data.error0
         return lower, upper
 
     def answer(self, status: str, iterations: int, y: np.ndarray, error0: np.ndarray) -> Answer:

@@ -6,6 +6,7 @@ named boundary where the paper's z-up coordinates become NED (`paper_to_ned`).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -106,6 +107,8 @@ def wrap_angle(angle):
         wrapped = math.remainder(angle, 2.0 * math.pi)  # exact, in [-π, π]
         return math.pi if wrapped <= -math.pi else wrapped
     angle = np.asarray(angle, dtype=float)
+    if angle.size and float(np.abs(angle).max()) < math.pi:  # each tick's window: in range
+        return angle.copy()
     wrapped = np.pi - np.mod(np.pi - angle, 2.0 * np.pi)  # rounding may leave it at -π
     wrapped = np.where(wrapped <= -np.pi, np.pi, wrapped)
     return np.where((angle > -np.pi) & (angle <= np.pi), angle, wrapped)
@@ -162,11 +165,17 @@ def turn_xy_pairs(values: np.ndarray, first_indices, angle_rad: float) -> np.nda
             x, y = float(out[i]), float(out[i + 1])
             out[i], out[i + 1] = c * x - s * y, s * x + c * y
         return out
-    for i in first_indices:
-        x, y = values[..., i], values[..., i + 1]
-        out[..., i] = c * x - s * y
-        out[..., i + 1] = s * x + c * y
+    # many vectors (the reference window, each tick): every pair in one product, [x y] R
+    columns = _pair_columns(tuple(first_indices))
+    pairs = out[..., columns].reshape(*out.shape[:-1], -1, 2)
+    out[..., columns] = (pairs @ np.array([[c, s], [-s, c]])).reshape(*out.shape[:-1], -1)
     return out
+
+
+@functools.cache
+def _pair_columns(first_indices: tuple[int, ...]) -> np.ndarray:
+    """The columns (i, i + 1, j, j + 1, ...) of the pairs that first_indices start."""
+    return np.array([[i, i + 1] for i in first_indices]).ravel()
 
 
 def to_heading_frame(states: np.ndarray, heading_rad: float) -> np.ndarray:

@@ -94,9 +94,9 @@ class Mixer:
     def _fits(self, thrusts: np.ndarray) -> bool:
         """Within limits up to 0.1 % of full thrust: a QP solved to tolerance counts as inside."""
         eps = 1e-3 * self.thrust_max_n
-        return bool(
-            np.all(thrusts >= self.thrust_min_n - eps)
-            and np.all(thrusts <= self.thrust_max_n + eps)
+        return (
+            float(thrusts.min()) >= self.thrust_min_n - eps
+            and float(thrusts.max()) <= self.thrust_max_n + eps
         )
 
     def normalize(self, wrench: np.ndarray) -> np.ndarray:
