@@ -51,10 +51,10 @@ from mavquad.loopback import (
 )
 from mavquad.offboard.rate_check import TICK_SHARE_MAX, TickCost
 from mavquad.planning.missions import pattern_segments
-from mavquad.planning.trajectories import Hover, mission
+from mavquad.planning.trajectories import Helix, Hover, mission
 from mavquad.sim.physics import Plant
 from mavquad.sim.runner import fly as sim_fly
-from mavquad.tick import TICK_STAGES
+from mavquad.tick import TICK_STAGES, build_tick
 
 TRAJECTORY = "figure8"
 PERCENTILES = (50, 99, 99.9)
@@ -173,6 +173,34 @@ def in_process_flight(vehicle, config) -> object:
     return sim_fly(vehicle, plant, config, Hover(np.zeros(3)), 10.0)
 
 
+def idle_tick_cost(idle_s: float = 0.009, ticks: int = 600) -> dict:
+    """The same tick in process (no MAVLink, no other process), CPU time p50 / p99 in ms:
+    back to back, and after idle_s of sleep before each, as a 100 Hz loop idles between
+    ticks: what waking to a tick costs on this host (caches and CPU state), apart from the
+    tick's own work."""
+    vehicle, config = load_vehicle("default"), ControllerConfig()
+    helix = Helix([0.0, 0.0, -1.0])
+    start = np.zeros(12)
+    start[:3] = helix.start_ned
+
+    def cost_ms(sleep_s: float) -> dict:
+        plant = Plant(vehicle, state=start)
+        tick = build_tick(vehicle, helix, config, plant.state, span_s=ticks * config.dt_s)
+        tick.plan.start_tick = 0
+        cpu_ms = []
+        for k in range(ticks):
+            measurement = plant.state
+            time.sleep(sleep_s)
+            started = time.thread_time()
+            out = tick(measurement, k, k).output
+            cpu_ms.append(1e3 * (time.thread_time() - started))
+            plant.command_rotor_thrusts(out.rotor_thrusts_n)
+            plant.advance(config.dt_s)
+        return percentile_stats(np.array(cpu_ms[ticks // 6 :]), PERCENTILES)  # past take-off
+
+    return {"idle_s": idle_s, "back_to_back_ms": cost_ms(0.0), "after_idle_ms": cost_ms(idle_s)}
+
+
 def host_stalls(seconds: float) -> dict:
     """Gaps in a busy loop: time the host took the CPU away from a process that never waits."""
     gaps = []
@@ -237,6 +265,7 @@ def markdown(result: dict) -> str:
             (f"of which, p50 / p99: {title}", pair(rt["stages_ms"][stage], 3), "")
             for stage, title in STAGE_ROWS.items()
         ),
+        *_idle_rows(result.get("idle_tick")),
         (
             "CPU share of one core: controller / SITL",
             f"{100 * rt['cpu_share']['controller']:.0f} % / {100 * rt['cpu_share']['sitl']:.0f} %",
@@ -283,6 +312,21 @@ def markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _idle_rows(idle: dict | None) -> list[tuple[str, str, str]]:
+    """The in-process tick back to back and after idling (absent from older runs)."""
+    if idle is None:
+        return []
+    return [
+        (
+            "the same tick in process, CPU p50 / p99: back to back / after "
+            f"{idle['idle_s'] * 1e3:.0f} ms asleep before each (as at 100 Hz)",
+            f"{idle['back_to_back_ms']['p50']:.2f} / {idle['back_to_back_ms']['p99']:.2f} ms; "
+            f"{idle['after_idle_ms']['p50']:.2f} / {idle['after_idle_ms']['p99']:.2f} ms",
+            "",
+        )
+    ]
+
+
 def _fits(check: dict) -> bool:
     """The verdict the flight was checked with (summary.json's tick_check); a record from
     before the verdict was kept is judged by today's `rate_check.TickCost.fits`."""
@@ -320,6 +364,7 @@ def main() -> int:
     }
     result["host"]["busy_loop"] = host_stalls(2.0 if args.quick else 5.0)
     result["gc"] = gc_pause()
+    result["idle_tick"] = idle_tick_cost()
     result["realtime_100hz"] = fly(100.0, args.seconds)
     searched = [fly(float(rate), args.rate_seconds) for rate in args.rates.split(",")]
     held = [
