@@ -45,9 +45,8 @@ class Reference:
         (a controller's `preview_ticks`: consecutive, or its horizon's nodes) under a constant
         external force, holding the last sample past the end."""
         idx = np.minimum(k + offsets_ticks, len(self.t_s) - 1)
-        state, wrench = self.state[idx], self.wrench[idx]
-        if force_ned is not None and np.any(force_ned):
-            state, wrench = state.copy(), wrench.copy()
+        state, wrench = self.state[idx], self.wrench[idx]  # copies (fancy indexing)
+        if force_ned is not None and force_ned.any():
             euler, thrust = attitude_and_thrust(self.thrust_vector_n[idx] + force_ned, state[:, 5])
             state[:, 3:5] = euler[:, :2]
             wrench[:, 0] = thrust
