@@ -4,6 +4,7 @@ mixer's torques and the actuator normalization."""
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -148,6 +149,18 @@ def test_attitude_and_thrust_points_body_z_along_the_vector_with_the_yaw(vector,
     many, thrusts = attitude_and_thrust(np.array([vector, vector]), np.array([yaw, 0.0]))
     np.testing.assert_allclose(many[0], euler, atol=1e-12)
     assert thrusts.shape == (2,) and math.isclose(thrusts[1], thrust)
+
+
+@pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning")
+@pytest.mark.filterwarnings("ignore:divide by zero:RuntimeWarning")
+@pytest.mark.parametrize("vector", [(0.0, 0.0, 0.0), (0.0, 5.0, 0.0)])
+def test_attitude_and_thrust_of_no_attitude_is_nan_for_one_vector_as_for_many(vector):
+    """No thrust, or body z along the heading's y axis: no attitude, the same NaN on the float
+    path of one vector as on the arrays' (a daemon asking for it must not raise)."""
+    euler, thrust = attitude_and_thrust(vector, 0.0)
+    many, thrusts = attitude_and_thrust(np.array([vector]), np.array([0.0]))
+    assert np.isnan(euler).all() and np.isnan(many[0]).all()
+    assert thrust == thrusts[0] == math.hypot(*vector)
 
 
 def test_attitude_and_thrust_signs():

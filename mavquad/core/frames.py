@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import math
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -120,20 +121,42 @@ def attitude_and_thrust(thrust_along_body_z_n, yaw):
 
     T b3 = m (g e_z - a) + F_ext for an acceleration a under an external force F_ext. Body x is
     b1 = y_c × b3 / |y_c × b3| with the heading's horizontal y_c = (-sin ψ, cos ψ, 0). Takes one
-    vector (3,) or many (L, 3) with as many yaws; written by components, as it runs every tick.
+    vector (3,) and a yaw, or many (L, 3) with as many yaws; written by components, on Python
+    floats for one vector (the SITL's position loop and `coordinated_yaw` ask one at a time).
     """
+    if np.ndim(yaw) == 0 and np.ndim(thrust_along_body_z_n) == 1:
+        try:
+            return _attitude_and_thrust(*map(float, thrust_along_body_z_n), float(yaw), _FLOATS)
+        except ZeroDivisionError:  # no thrust, or b3 along y_c: no attitude, NaN as below
+            pass
     vector = np.asarray(thrust_along_body_z_n, dtype=float)
-    tx, ty, tz = vector[..., 0], vector[..., 1], vector[..., 2]
-    thrust = np.sqrt(tx * tx + ty * ty + tz * tz)
+    return _attitude_and_thrust(vector[..., 0], vector[..., 1], vector[..., 2], yaw, np)
+
+
+# what _attitude_and_thrust needs of NumPy, for Python floats
+_FLOATS = SimpleNamespace(
+    sqrt=math.sqrt,
+    cos=math.cos,
+    sin=math.sin,
+    arcsin=math.asin,
+    arctan2=math.atan2,
+    minimum=min,
+    maximum=max,
+)
+
+
+def _attitude_and_thrust(tx, ty, tz, yaw, xp):
+    """attitude_and_thrust by components: floats with xp = _FLOATS, arrays with xp = np."""
+    thrust = xp.sqrt(tx * tx + ty * ty + tz * tz)
     b3x, b3y, b3z = tx / thrust, ty / thrust, tz / thrust
-    cy, sy = np.cos(yaw), np.sin(yaw)
+    cy, sy = xp.cos(yaw), xp.sin(yaw)
     b1x, b1y, b1z = cy * b3z, sy * b3z, -sy * b3y - cy * b3x  # y_c × b3
-    norm = np.sqrt(b1x * b1x + b1y * b1y + b1z * b1z)
+    norm = xp.sqrt(b1x * b1x + b1y * b1y + b1z * b1z)
     b1x, b1y, b1z = b1x / norm, b1y / norm, b1z / norm
     b2z = b3x * b1y - b3y * b1x  # (b3 × b1)_z
-    # R = [b1 b2 b3]; the extraction of euler_from_rotation, vectorized (.T: (3, L) -> (L, 3))
-    pitch = -np.arcsin(np.minimum(np.maximum(b1z, -1.0), 1.0))
-    euler = np.array([np.arctan2(b2z, b3z), pitch, np.arctan2(b1y, b1x)]).T
+    # R = [b1 b2 b3]; the extraction of euler_from_rotation (.T: (3, L) -> (L, 3))
+    pitch = -xp.arcsin(xp.minimum(xp.maximum(b1z, -1.0), 1.0))
+    euler = np.array([xp.arctan2(b2z, b3z), pitch, xp.arctan2(b1y, b1x)]).T
     return euler, thrust
 
 

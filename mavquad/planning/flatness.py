@@ -64,16 +64,18 @@ def coordinated_yaw(thrust_vector_n, jerk, yaw_cmd, yaw_rate_cmd, mass_kg, dt_s,
     yaw = np.empty(len(yaw_cmd))
     yaw_rate = np.empty(len(yaw_cmd))
     psi = float(yaw_cmd[0])
-    for k in range(len(yaw_cmd)):
-        euler, thrust = attitude_and_thrust(thrust_vector_n[k : k + 1], np.array([psi]))
-        roll, pitch = euler[0, 0], euler[0, 1]
-        b1 = (math.cos(pitch) * math.cos(psi), math.cos(pitch) * math.sin(psi), -math.sin(pitch))
-        q = -mass_kg * float(np.dot(jerk[k], b1)) / float(thrust[0])
-        rate = (
-            math.sin(roll) * q / math.cos(pitch)
-            + yaw_rate_cmd[k]
-            + wrap_angle(yaw_cmd[k] - psi) / return_s
-        )
+    # on Python floats, a sample at a time: the integration is sequential
+    samples = zip(
+        *(np.asarray(a).tolist() for a in (thrust_vector_n, jerk, yaw_cmd, yaw_rate_cmd)),
+        strict=True,
+    )
+    for k, (vector, (jx, jy, jz), psi_cmd, psi_rate_cmd) in enumerate(samples):
+        euler, thrust = attitude_and_thrust(vector, psi)
+        roll, pitch = float(euler[0]), float(euler[1])
+        cp = math.cos(pitch)
+        q = -mass_kg * (jx * cp * math.cos(psi) + jy * cp * math.sin(psi) - jz * math.sin(pitch))
+        q /= thrust  # q = -m j·b1 / T
+        rate = math.sin(roll) * q / cp + psi_rate_cmd + wrap_angle(psi_cmd - psi) / return_s
         yaw[k], yaw_rate[k] = psi, rate
         psi += rate * dt_s
     return yaw, yaw_rate
