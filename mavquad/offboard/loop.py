@@ -207,7 +207,7 @@ class ControlLoop:
 
     def _next_tick(self) -> int:
         """The next tick the loop runs: the one after the last, or in real time the first whose
-        window is still open (building a plan holds the event loop for 0.1-0.3 s: a clock that
+        window is still open (building a plan holds the event loop for 20-40 ms: a clock that
         started before would skip its first ticks)."""
         if self.lockstep:
             return self._k + 1
