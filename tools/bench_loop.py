@@ -54,7 +54,7 @@ from mavquad.planning.missions import pattern_segments
 from mavquad.planning.trajectories import Helix, Hover, mission
 from mavquad.sim.physics import Plant
 from mavquad.sim.runner import fly as sim_fly
-from mavquad.tick import TICK_STAGES, build_tick
+from mavquad.tick import TICK_STAGES
 
 TRAJECTORY = "figure8"
 PERCENTILES = (50, 99, 99.9)
@@ -173,7 +173,19 @@ def in_process_flight(vehicle, config) -> object:
     return sim_fly(vehicle, plant, config, Hover(np.zeros(3)), 10.0)
 
 
-def idle_tick_cost(idle_s: float = 0.009, ticks: int = 600) -> dict:
+class _AsleepBeforeEachTick:
+    """Perfect sensors that take idle_s of sleep to measure: the tick after each wakes as a
+    real-time loop's does (`sim.runner.fly` measures right before it ticks)."""
+
+    def __init__(self, idle_s: float):
+        self.idle_s = idle_s
+
+    def measure(self, state):
+        time.sleep(self.idle_s)
+        return state
+
+
+def idle_tick_cost(idle_s: float = 0.009, seconds: float = 6.0) -> dict:
     """The same tick in process (no MAVLink, no other process), CPU time p50 / p99 in ms:
     back to back, and after idle_s of sleep before each, as a 100 Hz loop idles between
     ticks: what waking to a tick costs on this host (caches and CPU state), apart from the
@@ -183,22 +195,16 @@ def idle_tick_cost(idle_s: float = 0.009, ticks: int = 600) -> dict:
     start = np.zeros(12)
     start[:3] = helix.start_ned
 
-    def cost_ms(sleep_s: float) -> dict:
+    def cost_ms(sensors) -> dict:
         plant = Plant(vehicle, state=start)
-        tick = build_tick(vehicle, helix, config, plant.state, span_s=ticks * config.dt_s)
-        tick.plan.start_tick = 0
-        cpu_ms = []
-        for k in range(ticks):
-            measurement = plant.state
-            time.sleep(sleep_s)
-            started = time.thread_time()
-            out = tick(measurement, k, k).output
-            cpu_ms.append(1e3 * (time.thread_time() - started))
-            plant.command_rotor_thrusts(out.rotor_thrusts_n)
-            plant.advance(config.dt_s)
-        return percentile_stats(np.array(cpu_ms[ticks // 6 :]), PERCENTILES)  # past take-off
+        cpu_ms = sim_fly(vehicle, plant, config, helix, seconds, sensors).tick_cpu_ms
+        return percentile_stats(cpu_ms[len(cpu_ms) // 6 :], PERCENTILES)  # past the start
 
-    return {"idle_s": idle_s, "back_to_back_ms": cost_ms(0.0), "after_idle_ms": cost_ms(idle_s)}
+    return {
+        "idle_s": idle_s,
+        "back_to_back_ms": cost_ms(None),
+        "after_idle_ms": cost_ms(_AsleepBeforeEachTick(idle_s)),
+    }
 
 
 def host_stalls(seconds: float) -> dict:
