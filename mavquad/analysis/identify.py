@@ -213,7 +213,7 @@ def _airborne(height_m: np.ndarray, dt: float) -> slice:
     """The ticks from the first to the last more than AIRBORNE_M above the start height."""
     airborne = np.flatnonzero(height_m > AIRBORNE_M)
     if len(airborne) * dt < HOVER_MIN_S:
-        raise IdentifyError("less than 1 s airborne: nothing to identify from")
+        raise IdentifyError(f"less than {HOVER_MIN_S:g} s airborne: nothing to identify from")
     return slice(airborne[0], airborne[-1] + 1)
 
 

@@ -771,8 +771,7 @@ class Flight:
         self.home = sample.state[:3].copy()
         self.mission = self._mission(sample.state[5])
         # the plan first, then its clock: building it (20-40 ms, more under load) holds the event
-        # loop, and a clock started before would put the take-off that far into its ramp,
-        # skipped ticks
+        # loop, and a clock started before would skip that far into the take-off's ramp
         self.loop.replan(self.mission)
         self.loop.start()
         self._learn_hover_in("settle")
