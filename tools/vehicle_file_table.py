@@ -1,7 +1,7 @@
 """Start state x vehicle file x autopilot: how `mavquad fly` copes with a vehicle file that is
 wrong and with a vehicle that already flies (issue 14's table).
 
-    python tools/vehicle_file_table.py --json > runs.json   # ~30 min: 3 autopilots x 3 files
+    python tools/vehicle_file_table.py --json > runs.json   # ~12 min: 3 autopilots x 3 files
                                                             # x 2 start states, one flight each
     python tools/vehicle_file_table.py --markdown --from-json runs.json   # the README's table
     python tools/vehicle_file_table.py --autopilots sitl --markdown       # one autopilot only
