@@ -377,7 +377,9 @@ def test_lockstep_running_free_behind_real_time_still_answers_commands(tmp_path)
     """No controller echoes, and at 1000x real time the plant cannot keep up: the loop ticks
     back to back, and must still read its links between ticks (it once read them only when it
     gave up catching up, every MAX_LAG_S, so that an arming went unanswered for seconds)."""
-    sitl, client = start(tmp_path, "--lockstep", "--speed-factor", "1000")
+    # 10 Hz ticks of 100 physics steps: behind real time, yet few enough messages that a
+    # client on a loaded machine reads them all (at 100 Hz its ack was lost in the flood)
+    sitl, client = start(tmp_path, "--lockstep", "--speed-factor", "1000", "--rate-hz", "10")
     try:
         client.wait("ATTITUDE", timeout=3)
         client.collect(1.5)  # past --lockstep-timeout-s: time runs free
@@ -387,7 +389,7 @@ def test_lockstep_running_free_behind_real_time_still_answers_commands(tmp_path)
             ack = client.command(mavlink2.MAV_CMD_REQUEST_MESSAGE, 148)
             assert ack.result == mavlink2.MAV_RESULT_ACCEPTED
             latencies_s.append(time.monotonic() - sent)
-        # measured about 1 ms; reading links only every MAX_LAG_S (0.25 s) gave ~0.12 s: the bound
+        # measured 5-6 ms; reading links only every MAX_LAG_S (0.25 s) gave 0.26 s: the bound
         # sits between the two, not at 3x the first, so that a loaded test machine passes
         assert sorted(latencies_s)[5] < 0.03, latencies_s
     finally:
