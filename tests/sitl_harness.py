@@ -45,8 +45,11 @@ class Client:
         return next(iter(self.conn.clients))
 
     def pump(self, timeout: float) -> None:
-        """Receive for up to timeout seconds (returns after the first message)."""
-        msg = self.conn.recv_match(blocking=True, timeout=max(0.0, timeout))
+        """Receive for up to timeout s (returns after the first message); 0: only what is queued."""
+        if timeout > 0:
+            msg = self.conn.recv_match(blocking=True, timeout=timeout)
+        else:  # recv_match's timeout=0 gives up before it reads, whatever is queued
+            msg = self.conn.recv_match(blocking=False)
         while msg is not None:
             if msg.get_type() != "BAD_DATA":
                 self.history.append(msg)
