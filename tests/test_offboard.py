@@ -27,8 +27,8 @@ from mavquad.analysis.flightlog import read_csv
 from mavquad.core.dynamics import hover_wrench
 from mavquad.core.mixer import Mixer
 from mavquad.core.vehicle import load_vehicle
-from mavquad.offboard.flight import AT_REST_HOLD_S
 from mavquad.offboard.loop import FLIGHT_COLUMNS
+from mavquad.offboard.preflight import AT_REST_HOLD_S
 from mavquad.planning.trajectories import LANDING_BELOW_M
 from mavquad.sim.physics import Plant
 

@@ -22,7 +22,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mavquad.core.frames import quaternion_from_euler
 from mavquad.mavlink.telemetry import AT_REST_SPEED_MPS, Telemetry
-from mavquad.offboard.flight import RESET_SETTLE_S
+from mavquad.offboard.preflight import RESET_SETTLE_S
 
 flies_px4 = pytest.mark.skipif(PX4.folder() is None, reason=PX4.skip_reason())
 FLIGHT_TIMEOUT_S = 240.0  # readiness: ~25 s after the boot, 5-15 s again after a landing

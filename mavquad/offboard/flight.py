@@ -5,7 +5,7 @@ it listens, and hints at the usual mistakes: udpin/udpout, port, system id; the 
 and flight.tlog are made once it answers) -> pick the output its autopilot type
 takes (`mavquad.offboard.outputs`: which message, which offboard mode, which samples) -> ask
 for its samples (ATTITUDE and LOCAL_POSITION_NED, or ODOMETRY) at the loop rate, and its status
--> find its state before sending anything that moves it (`_find_start_state`: armed, its
+-> find its state before sending anything that moves it (`preflight.find_start_state`: armed, its
 EXTENDED_SYS_STATE landed state, altitude over home, mode): airborne, it is taken over where it
 is (`--takeover hold`, the default) or left as it is (`--takeover refuse`, exit 1); see "In the
 air" below -> on the ground:
@@ -90,14 +90,10 @@ from pymavlink.dialects.v20 import common as mavlink2
 from mavquad.control.config import ControllerConfig
 from mavquad.core.frames import tilt_rad
 from mavquad.heap import freeze_heap
-from mavquad.mavlink.client import ParameterError, VehicleClient
+from mavquad.mavlink.client import VehicleClient
 from mavquad.mavlink.commands import result_name
 from mavquad.mavlink.link import MavLink
-from mavquad.mavlink.telemetry import (
-    AT_REST_SPEED_MPS,
-    ONBOARD_COMPONENT,
-    Telemetry,
-)
+from mavquad.mavlink.telemetry import ONBOARD_COMPONENT, Telemetry
 from mavquad.offboard.errors import (
     EXIT_INTERRUPTED,
     EXIT_REFUSED,
@@ -116,18 +112,30 @@ from mavquad.offboard.handback import (
     OwnLanding,
     never,
 )
+from mavquad.offboard.hover_refit import refit_to_hover
+from mavquad.offboard.landing import landing_at_ground, landing_started, lifted_off, touched_down
 from mavquad.offboard.loop import FLIGHT_COLUMNS, ControlLoop, warn
 from mavquad.offboard.options import FlightOptions
 from mavquad.offboard.outputs import Autopilot, autopilot_for, make_output
+from mavquad.offboard.preflight import (
+    SUPERVISOR_PERIOD_S,
+    autopilot_hover_thrust,
+    check_output,
+    check_telemetry_rate,
+    find_start_state,
+    heartbeat_awaited,
+    read_attitude_p,
+    require_bits,
+    wait_heartbeat,
+    wait_ready,
+)
 from mavquad.offboard.rate_check import TickCost
 from mavquad.offboard.recorder import CsvRecorder
 from mavquad.offboard.states import State, StateLog
 from mavquad.offboard.status import Progress, StatusLine, StatusSnapshot
 from mavquad.planning.heading import turned_pattern
-from mavquad.planning.missions import check_flyable, pattern_segments
 from mavquad.planning.trajectories import (
     LANDING_BELOW_M,
-    PlanError,
     Segment,
     Sequence,
     SmoothMove,
@@ -138,43 +146,13 @@ from mavquad.planning.trajectories import (
 PRESTREAM_S = 1.0  # setpoints stream this long before mode switch and arming (PX4: > 2 Hz, ~1 s)
 MODE_TIMEOUT_S = 5.0
 STREAM_ACK_TIMEOUT_S = 1.0  # SET_MESSAGE_INTERVAL is only a request: no ACK is not an error
-PARAM_TIMEOUT_S = 1.0  # for the parameters asked for; those untold take their defaults
-# before arming the estimate must have been at rest (AT_REST_SPEED_MPS) this long, and its
-# latest reset this long ago: after its GPS reset (tens to hundreds of metres) PX4 SIH's EKF2
-# pulls its position in for seconds more (0.6 m still to go after 5 s, 0.2 m after 7 s); a CI
-# take-off 1-2 s after one tipped to the guard's 65 deg (with the pre-start setpoints since
-# made idle, `ControlLoop`)
-AT_REST_HOLD_S = 1.0
-RESET_SETTLE_S = 6.0
-READY_TIMEOUT_S = 120.0  # for position and pre-arm readiness (ArduPilot SITL: ~42 s, PX4 ~35 s)
-RATE_SHARE_MIN = 0.8  # samples/s (counted while setpoints stream before arming) below this
-# share of the loop rate are warned about
 AUTOPILOT_LAND_TIMEOUT_S = 40.0  # for its LAND to disarm (PX4 SIH from 1 m: ~10 s)
-LIFTOFF_M = 0.05  # above home: airborne (when the vehicle does not say so)
 EXTENDED_SYS_STATE_HZ = 5.0
-SUPERVISOR_PERIOD_S = 0.05
-
 # the hover thrust is learned in the settle after the take-off, or in the hold after a
 # take-over, from this long into it (the climb's end, the mode switch, are over by then)
 LEARN_AFTER_S = 0.75
-HOVER_MISMATCH_SHARE = 0.15  # a learned hover thrust this far off the file's is said
-# a vehicle this much weaker than filed (or less) flies its plan unchecked: a plan keeps 8 % of
-# the rotors' thrust for the feedback (`mavquad.planning.feasibility`), and checking holds the
-# event loop for 0.1-0.3 s (PX4 SIH with px4_sih learns 0.99-1.003)
-REPLAN_ABOVE_SHARE = 0.02
-HOVER_PARAM_RANGE = (0.05, 0.95)  # an autopilot's hover thrust parameter outside is not used
-
-# taking over in the air
-LANDED_STATE_WAIT_S = 2.0  # for EXTENDED_SYS_STATE (asked for at 5 Hz); then judged without it
-AIRBORNE_ALTITUDE_M = 0.3  # armed, landed state unknown, this far over home: airborne
 TAKEOVER_S = 3.0  # the plan holds where the vehicle was taken over this long: the mode
 # switch (after PRESTREAM_S of setpoints) falls inside it, then the pattern starts
-IN_THE_AIR = (
-    mavlink2.MAV_LANDED_STATE_IN_AIR,
-    mavlink2.MAV_LANDED_STATE_TAKEOFF,
-    mavlink2.MAV_LANDED_STATE_LANDING,
-)
-HEARTBEAT_TELL_S = 1.0  # the heartbeat wait says what it waits for after this long
 FAULTS = ("telemetry", "nan-command")  # --inject-fault KIND@SECONDS (flight time)
 
 
@@ -360,11 +338,13 @@ class Flight:
     async def _prepare(self) -> None:
         """Find the vehicle, start its telemetry and the control loop, holding where it is."""
         options = self.options
-        heartbeat = await self._before_take_off(self._wait_heartbeat())
+        heartbeat = await self._before_take_off(
+            wait_heartbeat(options, self.telemetry, self.link, self.progress)
+        )
         if heartbeat is None:
             raise FlightError(
                 f"no heartbeat from a vehicle within {options.heartbeat_timeout_s:g} s: "
-                + self._heartbeat_awaited(),
+                + heartbeat_awaited(options, self.telemetry, self.link),
                 EXIT_USAGE,
             )
         self._open_logs()
@@ -380,7 +360,7 @@ class Flight:
         ap = self.autopilot
         if self.output_name == "auto":
             self.output_name = ap.output
-        self._check_output(ap)
+        check_output(self.output_name, ap)
         # in lockstep the vehicle sends ATTITUDE and LOCAL_POSITION_NED every tick (our loop runs
         # one tick per sample), whatever else it streams: mavquad-sitl's px4 profile sends
         # ODOMETRY at PX4's 30 Hz beside them
@@ -405,17 +385,21 @@ class Flight:
                 mavlink2.MAVLINK_MSG_ID_ODOMETRY, self.config.rate_hz
             )
         # before anything that could move it: is it flying, and may we take it?
-        await self._before_take_off(self._find_start_state())
+        self.airborne = await self._before_take_off(
+            find_start_state(self.telemetry, ap, self.states, self.progress, options.takeover)
+        )
         # ready before the loop starts (a loop run long on the ground, through the estimator's
         # jumps at boot, starts its flight badly), unless it cannot be in the mode it is in
-        # (`_wait_ready`): then once in our mode, before arming; in the air: flying is ready
+        # (`preflight.wait_ready`): then once in our mode, before arming; in the air: flying
+        # is ready
         mode = self.telemetry.heartbeat.custom_mode
         if not self.airborne:
-            await self._before_take_off(
-                self._wait_ready(prearm=mode not in (ap.custom_mode, ap.land_custom_mode))
-            )
+            prearm = mode not in (ap.custom_mode, ap.land_custom_mode)
+            await self._before_take_off(wait_ready(self.telemetry, ap, self.progress, prearm))
         if ap.required_bits is not None:
-            await self._before_take_off(self._require_bits(*ap.required_bits))
+            await self._before_take_off(
+                require_bits(self.client, ap, *ap.required_bits, options.set_guid_options)
+            )
         self._tell_resets()  # those on the ground so far: the plan's origin is taken after them
         first = self.telemetry.sample
         self.home = first.state[:3].copy()
@@ -436,7 +420,7 @@ class Flight:
         self.mission = self._mission(first.state[5])
         attitude_p = options.attitude_p
         if self.output_name == "attitude" and attitude_p is None:
-            attitude_p = await self._before_take_off(self._read_attitude_p())
+            attitude_p = await self._before_take_off(read_attitude_p(self.client, ap))
         output = make_output(
             self.output_name, self.link, self.vehicle, options.target_system, attitude_p
         )
@@ -471,53 +455,6 @@ class Flight:
         tlog.unlink(missing_ok=True)
         self.link.start_tlog(tlog)
 
-    async def _wait_heartbeat(self):
-        """The vehicle's first autopilot HEARTBEAT, or None after --heartbeat-timeout-s; what
-        is awaited, and where, is said after HEARTBEAT_TELL_S, then now and then."""
-        timeout_s, telemetry = self.options.heartbeat_timeout_s, self.telemetry
-        started = time.monotonic()
-        told = False
-        while (waited_s := time.monotonic() - started) < timeout_s:
-            wait_s = min(timeout_s - waited_s, HEARTBEAT_TELL_S)
-            if (heartbeat := await telemetry.wait_heartbeat(wait_s)) is not None:
-                return heartbeat
-            if time.monotonic() - started >= timeout_s:
-                break  # the error says it all
-            if not told:
-                warn(f"waiting for {self._heartbeat_awaited()}")
-                told = True
-            else:
-                awaited = f"a HEARTBEAT from system {self.options.target_system}"
-                self.progress(awaited, time.monotonic() - started, timeout_s)
-        return None
-
-    def _heartbeat_awaited(self) -> str:
-        """What the heartbeat wait waits for, where, and the hint for the usual mistakes: the
-        udpin/udpout direction, the port, the system id."""
-        options, link = self.options, self.link
-        system = options.target_system
-        text = f"a HEARTBEAT from system {system} (its autopilot, component 1) on {options.connect}"
-        kind, _, rest = options.connect.partition(":")
-        port = rest.rpartition(":")[2]
-        if self.telemetry.other_systems:
-            heard = ", ".join(str(s) for s in sorted(self.telemetry.other_systems))
-            return f"{text}: heard system {heard}, not {system}: pass --target-system {heard}"
-        if link.stats.rx_packets:
-            return f"{text}: {link.stats.rx_packets} messages came, none an autopilot's HEARTBEAT"
-        if kind == "udpout":
-            return (
-                f"{text}: nothing came; udpout sends there and hears only replies: a vehicle "
-                f"that sends first (mavquad-sitl, PX4 SITL) needs udpin:0.0.0.0:PORT, PORT the "
-                "one it sends to"
-            )
-        if kind in ("udpin", "udp"):
-            return (
-                f"{text}: nothing came to port {port}: is the vehicle sending to it "
-                f"(mavquad-sitl --offboard udpout:127.0.0.1:{port}; PX4 SITL sends to 14540), "
-                "or does it wait to be sent to first (then udpout:HOST:PORT)?"
-            )
-        return f"{text}: nothing came"
-
     def _mission(self, heading_rad: float, here=None) -> Sequence:
         """The plan, from home on the ground: take-off, the pattern (turned to the heading with
         --pattern-frame heading), landing (--end land); taken over in the air, from where the
@@ -541,158 +478,6 @@ class Flight:
             segments.append(landing_segment(flown.end_ned, self.home[2]))
         return Sequence(here, segments, heading_rad)
 
-    async def _find_start_state(self) -> None:
-        """Find the vehicle's state before anything that moves it is sent: armed (HEARTBEAT
-        base_mode), its landed state (EXTENDED_SYS_STATE, asked for; up to
-        LANDED_STATE_WAIT_S), its altitude over home (LOCAL_POSITION_NED's origin, where it
-        booted) and its mode.  Airborne: taken over (`airborne`), or with --takeover refuse
-        left as it is, in one line, exit 1."""
-        telemetry, ap = self.telemetry, self.autopilot
-        started = time.monotonic()
-        while True:
-            waited_s = time.monotonic() - started
-            stale = telemetry.stale(time.monotonic())
-            if not stale and (telemetry.landed_state_known or waited_s > LANDED_STATE_WAIT_S):
-                break
-            if waited_s > READY_TIMEOUT_S:
-                raise FlightError(
-                    f"the vehicle's position estimate did not come within {READY_TIMEOUT_S:g} s"
-                )
-            awaited = "position estimate" if stale else "landed state (EXTENDED_SYS_STATE)"
-            self.progress(f"the vehicle's {awaited}", waited_s, READY_TIMEOUT_S, awaited)
-            await asyncio.sleep(SUPERVISOR_PERIOD_S)
-        altitude_m = -float(telemetry.sample.state[2])
-        landed = telemetry.landed_state if telemetry.landed_state_known else None
-        if not telemetry.armed:
-            self.airborne = False
-        elif landed is not None and landed != mavlink2.MAV_LANDED_STATE_UNDEFINED:
-            self.airborne = landed in IN_THE_AIR
-        else:
-            self.airborne = altitude_m > AIRBORNE_ALTITUDE_M
-        landed_name = "landed state unknown"
-        if landed is not None:
-            landed_name = mavlink2.enums["MAV_LANDED_STATE"][landed].name
-        mode = ap.name_mode(telemetry.heartbeat)
-        warn(
-            f"the vehicle is {'armed' if telemetry.armed else 'disarmed'}, {landed_name}, "
-            f"{altitude_m:.2f} m over home, in {mode}"
-        )
-        if not self.airborne:
-            on_ground = State.ARMED_ON_GROUND if telemetry.armed else State.DISARMED_ON_GROUND
-            self.states.enter(on_ground)
-            return
-        self.states.enter(State.AIRBORNE_UNDER_AUTOPILOT)
-        if self.options.takeover == "refuse":
-            self.states.enter(State.DONE, "--takeover refuse")
-            raise FlightError(
-                f"the vehicle is airborne ({altitude_m:.1f} m over home, in {mode}): "
-                "--takeover refuse leaves it to the autopilot as it is",
-                hand_back=False,
-            )
-        warn(f"taking it over in the air from {mode}: no take-off, the plan starts here")
-
-    def _check_output(self, ap: Autopilot) -> None:
-        """An output the autopilot ignores is refused now, not after the mode switch fails."""
-        if self.output_name == "actuator" and ap.name != "generic":
-            raise FlightError(
-                f"--output actuator: {ap.name} does not fly SET_ACTUATOR_CONTROL_TARGET: use "
-                "--output rates or --output attitude (or leave --output auto)",
-                EXIT_USAGE,
-            )
-        if self.output_name != "actuator" and ap.name == "generic":
-            raise FlightError(
-                f"--output {self.output_name}: a generic autopilot (mavquad-sitl --profile "
-                "generic) flies SET_ACTUATOR_CONTROL_TARGET only: use --output actuator (or "
-                "auto), or start mavquad-sitl --profile px4",
-                EXIT_USAGE,
-            )
-
-    async def _wait_ready(self, prearm: bool, settled: bool = False) -> None:
-        """Wait for a position estimate (fresh samples), with prearm the autopilot's pre-arm
-        readiness if it reports one, and, disarmed, an estimate at rest (AT_REST_SPEED_MPS);
-        settled: at rest for AT_REST_HOLD_S and RESET_SETTLE_S after the estimator's latest
-        reset.  Say on stderr what is awaited now and then (Progress).
-        PX4 judges readiness in its current mode: disarmed in AUTO.LAND or in OFFBOARD (where
-        its last flight may have left it) it is never ready, or only while setpoints stream."""
-        telemetry, ap = self.telemetry, self.autopilot
-        started = time.monotonic()
-        samples = ("ODOMETRY or " if ap.odometry else "") + "ATTITUDE and LOCAL_POSITION_NED"
-        while True:
-            now = time.monotonic()
-            if telemetry.stale(now):
-                awaited = key = f"position estimate ({samples})"
-            elif prearm and ap.prearm_check and not telemetry.ready_to_arm:
-                awaited = key = "pre-arm checks (SYS_STATUS)"
-            elif not telemetry.armed and not self._at_rest(now, AT_REST_HOLD_S if settled else 0):
-                key = "estimate at rest"
-                awaited = (
-                    f"estimate to rest on the ground (it says {self._speed_mps():.2f} m/s; "
-                    f"< {AT_REST_SPEED_MPS:g} m/s"
-                    + (f" for {AT_REST_HOLD_S:g} s" if settled else "")
-                    + " to take off)"
-                )
-            elif not telemetry.armed and settled and self._settling():
-                key = "estimate settled"
-                awaited = (
-                    f"estimate to settle after its reset ({telemetry.since_reset_s():.1f} s ago; "
-                    f"take-off {RESET_SETTLE_S:g} s after one)"
-                )
-            else:
-                return
-            waited_s = now - started
-            if waited_s > READY_TIMEOUT_S:
-                raise FlightError(
-                    f"the vehicle's {awaited} did not come within {READY_TIMEOUT_S:g} s"
-                )
-            self.progress(f"the vehicle's {awaited}", waited_s, READY_TIMEOUT_S, key)
-            await asyncio.sleep(SUPERVISOR_PERIOD_S)
-
-    def _at_rest(self, now_s: float, rest_s: float) -> bool:
-        """The estimate has been at rest for rest_s up to now_s (0: the latest sample is)."""
-        rest_for_s = self.telemetry.at_rest_for_s(now_s)
-        return rest_for_s is not None and rest_for_s >= rest_s
-
-    def _settling(self) -> bool:
-        """The vehicle's estimator reset less than RESET_SETTLE_S ago."""
-        since_reset_s = self.telemetry.since_reset_s()
-        return since_reset_s is not None and since_reset_s < RESET_SETTLE_S
-
-    def _speed_mps(self) -> float:
-        """The speed of the latest sample's velocity estimate (a fresh sample exists)."""
-        return float(np.linalg.norm(self.telemetry.sample.state[6:9]))
-
-    def _check_telemetry_rate(self, since: tuple[float, int]) -> None:
-        """Samples per second since (time.monotonic(), seq): warn if far below the loop rate
-        asked for."""
-        since_s, first = since
-        rate_hz = (self.telemetry.sample.seq - first) / (time.monotonic() - since_s)
-        if rate_hz < RATE_SHARE_MIN * self.config.rate_hz:
-            warn(
-                f"the vehicle sends {rate_hz:.0f} samples/s, not the {self.config.rate_hz:g} asked"
-                " for: the estimator predicts between them"
-            )
-
-    async def _require_bits(self, name: str, bits: int) -> None:
-        """The offboard mode needs parameter name's bits set: check; set them with consent."""
-        value = await self.client.read_parameter(name, PARAM_TIMEOUT_S)
-        if value is None:
-            warn(f"the vehicle did not tell {name}: flying on, assuming bits {bits} are set")
-            return
-        if int(value) & bits == bits:
-            return
-        wanted = int(value) | bits
-        if not self.options.set_guid_options:
-            raise FlightError(
-                f"{name} is {int(value)}: {self.autopilot.mode_name} needs bits {bits} set "
-                f"({name} {wanted}); set it, or pass --set-guid-options to let mavquad do it",
-                EXIT_USAGE,
-            )
-        try:
-            await self.client.set_parameter(name, wanted, PARAM_TIMEOUT_S)
-        except ParameterError as exc:
-            raise FlightError(str(exc)) from None
-        warn(f"set {name} {int(value)} -> {wanted}")
-
     def _tell_resets(self) -> None:
         """Log the vehicle's estimator resets not logged yet (in flight: at what time)."""
         resets = self.telemetry.resets
@@ -712,28 +497,16 @@ class Flight:
         """Send thrust scaled to the autopilot's own hover thrust (its parameter) until ours is
         learned: a vehicle file far off would otherwise climb or sink at the take-over (ArduPilot
         with the default file: 0.50 sent where 0.37 hovers, the guard tripped 0.5 s in)."""
-        name = self.autopilot.hover_thrust_param
-        if name is None:
-            return
-        told = await self.client.read_parameter(name, PARAM_TIMEOUT_S)
-        if told is None or not HOVER_PARAM_RANGE[0] < told < HOVER_PARAM_RANGE[1]:
+        told = await autopilot_hover_thrust(self.client, self.autopilot)
+        if told is None:
             return
         filed = output.filed_hover_thrust
         output.thrust_scale = told / filed
         warn(
-            f"until the hover thrust is learned: the autopilot's, {name} {told:.3f} (--vehicle "
+            f"until the hover thrust is learned: the autopilot's, "
+            f"{self.autopilot.hover_thrust_param} {told:.3f} (--vehicle "
             f"{self.vehicle.name}: {filed:.3f})"
         )
-
-    async def _read_attitude_p(self) -> tuple[float, float, float]:
-        """The autopilot's attitude P gains from its parameters, defaults for those untold."""
-        defaults = self.autopilot.attitude_p
-        told = await self.client.read_parameters(tuple(defaults), PARAM_TIMEOUT_S)
-        gains = {name: told.get(name, default) for name, default in defaults.items()}
-        untold = [name for name in defaults if name not in told]
-        text = ", ".join(f"{name} {value:g}" for name, value in gains.items())
-        warn(f"attitude P gains {text}" + (f" ({', '.join(untold)}: default)" if untold else ""))
-        return tuple(gains.values())
 
     async def _take_off(self) -> None:
         """Stream setpoints for PRESTREAM_S, switch to the offboard mode and arm (in the order
@@ -745,7 +518,7 @@ class Flight:
         ticks = self._prestream_ticks
         await self._before_take_off(self._until(lambda: self.loop.sent >= ticks))
         if not self.options.lockstep:  # in lockstep the loop's rate is the vehicle's
-            self._check_telemetry_rate(since)
+            check_telemetry_rate(self.telemetry, since, self.config.rate_hz)
         elif self.loop.vehicle_skipped_ticks > self.loop.sent / 2:
             raise FlightError(
                 "--lockstep: the vehicle's clock runs without waiting for our setpoints (it is "
@@ -754,7 +527,8 @@ class Flight:
             )
         if not self.autopilot.arm_first:
             await self._set_mode()
-        await self._before_take_off(self._wait_ready(prearm=True, settled=True))
+        ready = wait_ready(self.telemetry, self.autopilot, self.progress, prearm=True, settled=True)
+        await self._before_take_off(ready)
         await self._arm()
         self.states.enter(State.ARMED_ON_GROUND)
         if self.autopilot.arm_first:
@@ -859,7 +633,7 @@ class Flight:
                 )
             in_mode = self._in_mode()
             if seen_in_mode and not in_mode:
-                if not telemetry.armed and self._landing_at_ground():
+                if not telemetry.armed and landing_at_ground(loop, self.home[2]):
                     warn("the vehicle disarmed itself at touchdown")
                     return EXIT_INTERRUPTED if self.signals else 0
                 # armed and not seen in our mode since telemetry came back: a failsafe of ours
@@ -875,11 +649,12 @@ class Flight:
                 seen_in_mode, confirmed_s = True, telemetry.heartbeat_s
             self._tell_resets()
             self._note_liftoff()
-            if self._landing_started():
+            if landing_started(loop):
                 self.states.enter(State.LANDING, "the plan's landing")
-            if self.autopilot.lands_itself and self._landing_started():
+            if self.autopilot.lands_itself and landing_started(loop):
                 return await self._land_by_autopilot()
-            if self._landing_at_ground() and self._touched_down():
+            ground_z = self.home[2]
+            if landing_at_ground(loop, ground_z) and touched_down(loop, telemetry, ground_z):
                 break
         await self.disarm(force=False, patience_s=LANDED_TIMEOUT_S)
         self.landed_by = "mavquad"
@@ -929,68 +704,26 @@ class Flight:
 
     def _hover_learned(self, scale: float) -> None:
         """Called by the loop in the tick the hover thrust is learned (it sends with it from
-        then on): a vehicle file far off is said, and a vehicle weaker than filed must still
-        fly the pattern within its limits (the check before take-off, with the thrust
-        learned). A pattern shaped to the limits (the step) is shaped again to the thrust
-        learned; one that still does not fit stops the loop before the pattern starts, and
-        the flight ends, handed back (`_supervise`).  Planning it again holds the event loop
-        for 0.1-0.3 s, while the vehicle hovers."""
-        identify = f"`mavquad identify {self.log_dir} --out FILE.toml`"
-        if math.isnan(scale):
-            warn(
-                "no steady hover to learn the hover thrust from (tilted, climbing, or its "
-                f"thrust swinging): flying with --vehicle {self.vehicle.name}'s; a vehicle that "
-                f"swings in a hover is far from its file: fly it with the file {identify} writes"
-            )
-            return
-        if abs(scale - 1.0) > HOVER_MISMATCH_SHARE:
-            more = "more" if scale > 1.0 else "less"
-            warn(
-                f"the vehicle needs {abs(scale - 1.0) * 100:.0f} % {more} thrust to hover than "
-                f"--vehicle {self.vehicle.name} says: learned, flying with it (the file "
-                f"{identify} writes has it, and the rest of what a flight shows)"
-            )
-        if scale <= 1.0 + REPLAN_ABOVE_SHARE:
-            return
-        # a vehicle that needs s times the thrust has 1/s of the rotors' thrust the file says
-        learned = replace(
-            self.vehicle, motor_speed_max_radps=self.vehicle.motor_speed_max_radps / scale**0.5
+        then on), before the pattern: the pattern fitted to the thrust learned
+        (`refit_to_hover`), or, where it does not fit, the loop stopped and the flight ended,
+        handed back (`_supervise`)."""
+        config = self.config
+        refit = refit_to_hover(
+            scale,
+            self.vehicle,
+            self.pattern,
+            self.options,
+            config.plan_limits,
+            config.yaw_return_s,
+            self.log_dir,
         )
-        options = self.options
-        try:
-            check_flyable(
-                options.trajectory,
-                self.pattern,
-                learned,
-                self.config.plan_limits,
-                options.takeoff_altitude_m,
-                self.config.yaw_return_s,
-            )
-            return
-        except PlanError as exc:
-            beyond = exc
-        try:
-            self.pattern = pattern_segments(
-                options.trajectory,
-                learned,
-                self.config.plan_limits,
-                options.duration,
-                options.takeoff_altitude_m,
-                self.config.yaw_return_s,
-            )
-        except PlanError:
-            self._refusal = (
-                f"with the hover thrust learned ({scale:.2f} x the file's), {beyond}: fly it "
-                f"with the file {identify} writes"
-            )
+        if refit.refusal is not None:
+            self._refusal = refit.refusal
             self.loop.stop()
-            return
-        self.mission = self._mission(*self._mission_from)
-        self.loop.reshape(self.mission)
-        warn(
-            f"with the hover thrust learned ({scale:.2f} x the file's) the {options.trajectory} "
-            "did not fit the thrust left: shaped again to it"
-        )
+        elif refit.pattern is not None:
+            self.pattern = refit.pattern
+            self.mission = self._mission(*self._mission_from)
+            self.loop.reshape(self.mission)
 
     def _in_mode(self) -> bool:
         """The latest HEARTBEAT shows the vehicle armed in our offboard mode."""
@@ -1016,24 +749,10 @@ class Flight:
         warn(f"back in {self.autopilot.mode_name} after {self.retakes_s[-1]:.2f} s")
 
     def _note_liftoff(self) -> None:
-        """Log when the vehicle leaves the ground (it says so, or it is LIFTOFF_M up)."""
-        if self.liftoff_s is not None:
-            return
-        in_air = self.telemetry.landed_state == mavlink2.MAV_LANDED_STATE_IN_AIR
-        if in_air or self.telemetry.sample.state[2] < self.home[2] - LIFTOFF_M:
+        """Log when the vehicle leaves the ground."""
+        if self.liftoff_s is None and lifted_off(self.telemetry, self.home[2]):
             self.liftoff_s = self.loop.flight_time_s
             warn(f"airborne {self.liftoff_s:.2f} s after the take-off started")
-
-    def _landing_span_s(self) -> tuple[float, float] | None:
-        """(start, end) of the current plan's landing on its clock; None without one."""
-        try:
-            return self.loop.plan.trajectory.span_s("landing")
-        except KeyError:  # --end hold
-            return None
-
-    def _landing_started(self) -> bool:
-        span = self._landing_span_s()
-        return span is not None and self.loop.plan_time_s >= span[0]
 
     async def _land_by_autopilot(self) -> int:
         """The pattern is flown: stop commanding, the landing ladder (`HandBack.land`): the
@@ -1041,21 +760,6 @@ class Flight:
         self.loop.stop()
         self.landed_by = await self._ladder().land("landing", AUTOPILOT_LAND_TIMEOUT_S)
         return EXIT_INTERRUPTED if self.signals else 0
-
-    def _landing_at_ground(self) -> bool:
-        """The plan is landing and its reference has reached the ground."""
-        loop = self.loop
-        return self._landing_started() and loop.ref_state[2] >= self.home[2]
-
-    def _touched_down(self) -> bool:
-        """Landed (as the vehicle or its telemetry says), or out of time for it."""
-        if self.telemetry.on_ground(self.home[2]):
-            return True
-        _, end_s = self._landing_span_s()
-        if self.loop.plan_time_s > end_s + LANDED_TIMEOUT_S:
-            warn(f"no touchdown {LANDED_TIMEOUT_S:g} s after the landing: disarming anyway")
-            return True
-        return False
 
     async def disarm(self, force: bool, patience_s: float = 0.0) -> None:
         """Disarm; a refusal is asked again for patience_s (its land detector may lag ours)."""
