@@ -14,12 +14,13 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mavquad.analysis.flightlog import read_csv
 from mavquad.control.common import ControlOutput
-from mavquad.control.config import ControllerConfig
+from mavquad.control.config import ControllerConfig, load_controller_config
 from mavquad.core.dynamics import hover_wrench
 from mavquad.core.frames import quaternion_from_euler
 from mavquad.core.mixer import Mixer
 from mavquad.core.vehicle import load_vehicle
 from mavquad.mavlink.telemetry import LANDED_HOLD_S, STALE_S, Telemetry
+from mavquad.offboard.flight import estimator_settings
 from mavquad.offboard.outputs import autopilot_for, make_output
 from mavquad.offboard.recorder import FLUSH_PERIOD_S, CsvRecorder
 from mavquad.offboard.states import State, StateLog
@@ -375,3 +376,19 @@ def test_state_log_says_and_keeps_each_transition_once():
         "state: connecting -> airborne under the autopilot",
         "state: airborne under the autopilot -> handed back (--end hold: HOLD)",
     ]
+
+
+def test_the_autopilots_estimator_noise_applies_unless_the_settings_give_their_own(tmp_path):
+    """PX4's EKF2 noise (its ODOMETRY) over the defaults; a settings file's [noise] over it."""
+    px4 = autopilot_for(mavlink2.MAV_AUTOPILOT_PX4)
+    ardupilot = autopilot_for(mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
+    defaults = ControllerConfig()
+    assert estimator_settings(defaults, px4, odometry_seen=True) == {
+        "noise": px4.noise,
+        "measured": px4.measured,
+    }
+    assert estimator_settings(defaults, px4, odometry_seen=False) == {}  # no EKF2 samples
+    assert estimator_settings(defaults, ardupilot, odometry_seen=True) == {}
+    path = tmp_path / "mine.toml"
+    path.write_text("[noise]\nposition_m = 0.007\n")
+    assert estimator_settings(load_controller_config(path), px4, odometry_seen=True) == {}

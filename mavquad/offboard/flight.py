@@ -156,6 +156,16 @@ TAKEOVER_S = 3.0  # the plan holds where the vehicle was taken over this long: t
 FAULTS = ("telemetry", "nan-command")  # --inject-fault KIND@SECONDS (flight time)
 
 
+def estimator_settings(config: ControllerConfig, ap: Autopilot, odometry_seen: bool) -> dict:
+    """The noise our estimator assumes and what it fuses, over config's: the autopilot's
+    estimator's own where its ODOMETRY came (PX4's EKF2), unless config has its own [noise]."""
+    defaults = ControllerConfig()
+    untold = config.noise == defaults.noise and config.measured == defaults.measured
+    if untold and odometry_seen and ap.noise is not None:
+        return {"noise": ap.noise, "measured": ap.measured}
+    return {}
+
+
 class Flight:
     """One `mavquad fly`: the supervisor around the control loop."""
 
@@ -410,12 +420,7 @@ class Flight:
         self.config = config = replace(
             self.config,
             floor_altitude_m=-(self.home[2] + LANDING_BELOW_M),
-            # its estimator's own (ODOMETRY: PX4's EKF2), not mavquad-sitl's px4 profile
-            **(
-                {"noise": ap.noise, "measured": ap.measured}
-                if self.telemetry.odometry_seen and ap.noise is not None
-                else {}
-            ),
+            **estimator_settings(self.config, ap, self.telemetry.odometry_seen),
         )
         self.mission = self._mission(first.state[5])
         attitude_p = options.attitude_p
