@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -39,6 +40,7 @@ from sitl.autopilot import AttitudeController, gains_for_vehicle
 
 VEHICLE = load_vehicle("default")
 CONFIG = ControllerConfig()
+PERIOD_S = 1.0 / CONFIG.rate_hz
 LIMITS = CONFIG.plan_limits
 MAV = mavlink2.MAVLink(None, 1, 1)  # an autopilot's codec, to build its messages
 
@@ -130,7 +132,7 @@ def test_waypoint_durations_are_unchanged():
 def adapter(name: str):
     sent = []
     link = SimpleNamespace(mav=mavlink2.MAVLink(None, 1, 191), send=sent.append)
-    return make_output(name, link, VEHICLE, 1), sent
+    return make_output(name, link, VEHICLE, 1, PERIOD_S), sent
 
 
 def command() -> ControlOutput:
@@ -172,6 +174,19 @@ def test_rates_output_leads_the_predicted_rates_by_the_motor_lag():
     assert msg.thrust == pytest.approx(thrust, rel=1e-6)
 
 
+def test_rates_output_leads_by_the_rate_loop_delay_less_a_period_where_the_file_has_one():
+    """The predicted rates are one period ahead; the rest of the rate loop's delay is lead."""
+    delayed = replace(VEHICLE, rate_loop_delay_s=0.095)
+    sent = []
+    link = SimpleNamespace(mav=mavlink2.MAVLink(None, 1, 191), send=sent.append)
+    out = command()
+    make_output("rates", link, delayed, 1, 0.02).send(out, 0)
+    [msg] = sent
+    lead = 0.075 * out.wrench[1:] / np.array(VEHICLE.inertia_kg_m2)
+    rates = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
+    assert np.allclose(rates, out.predicted_state[9:12] + lead, atol=1e-6)
+
+
 def test_attitude_output_makes_the_autopilots_p_loop_ask_for_the_rates_output():
     """The SITL's own attitude loop (PX4's P on the quaternion error), given the attitude sent
     and the predicted attitude, asks for the rates the rates output sends (within 5 %: PX4's
@@ -180,8 +195,8 @@ def test_attitude_output_makes_the_autopilots_p_loop_ask_for_the_rates_output():
     sent = []
     link = SimpleNamespace(mav=mavlink2.MAVLink(None, 1, 191), send=sent.append)
     out = command()
-    make_output("attitude", link, VEHICLE, 1, gains.attitude_p).send(out, 0)
-    make_output("rates", link, VEHICLE, 1).send(out, 0)
+    make_output("attitude", link, VEHICLE, 1, PERIOD_S, gains.attitude_p).send(out, 0)
+    make_output("rates", link, VEHICLE, 1, PERIOD_S).send(out, 0)
     attitude_msg, rates_msg = sent
     assert attitude_msg.type_mask == 7  # body rates ignored
     asked = AttitudeController(gains).rate_setpoint(tuple(attitude_msg.q), (0.1, -0.2, 0.3))

@@ -32,6 +32,9 @@ def test_a_file_path_loads(tmp_path):
     path = tmp_path / "v.toml"
     path.write_text(GOOD)
     assert load_vehicle(path).frame == "x"
+    assert load_vehicle(path).rate_loop_delay_s is None  # optional
+    path.write_text(GOOD + "rate_loop_delay_s = 0.095\n")
+    assert load_vehicle(path).rate_loop_delay_s == 0.095
 
 
 @pytest.mark.parametrize(
@@ -47,6 +50,8 @@ def test_a_file_path_loads(tmp_path):
         (("motor_speed_min_radps = 50.0", "motor_speed_min_radps = 2000.0"), "below"),
         (("mass_kg = 1.0", "mass_kg = nan"), "finite number"),
         (("mass_kg = 1.0", "mass_kg = [1"), "invalid TOML"),
+        (("mass_kg = 1.0", "mass_kg = 1.0\nrate_loop_delay_s = 0"), "rate_loop_delay_s must be"),
+        (("mass_kg = 1.0", "mass_kg = 1.0\nrate_loop_delay_s = 2"), "in (0, 1)"),
     ],
 )
 def test_bad_vehicle_files_are_refused_with_the_reason(tmp_path, change, message):

@@ -458,6 +458,8 @@ def vehicle_toml(vehicle: Vehicle, comments: list[str]) -> str:
     lines = [f"# {line}" if line else "#" for line in comments]
     for key in Vehicle.__dataclass_fields__:
         value = getattr(vehicle, key)
+        if value is None:  # an optional field not given
+            continue
         if isinstance(value, str):
             text = f'"{value}"'
         elif isinstance(value, tuple):

@@ -33,6 +33,10 @@ class Vehicle:
     motor_time_constant_s: float
     drag_coefficient: float
     drag_area_m2: float
+    # how long after a body-rate setpoint is sent the autopilot's closed rate loop flies it (s;
+    # the rates output asks that far ahead); None: one control period plus the motor lag, as a
+    # rate loop that answers at once through these motors does. Optional in a file.
+    rate_loop_delay_s: float | None = None
 
     @property
     def motor_thrust_max_n(self) -> float:
@@ -76,12 +80,13 @@ _POSITIVE = (
     "motor_time_constant_s",
 )
 _NON_NEGATIVE = ("motor_speed_min_radps", "drag_coefficient", "drag_area_m2")
+_OPTIONAL = {"rate_loop_delay_s": 1.0}  # optional positive fields, each below its bound
 
 
 def vehicle_from_mapping(data: dict, source: str = "<mapping>") -> Vehicle:
     """Validate a parsed vehicle table and build a Vehicle; raises VehicleError naming the field."""
     fields = {f for f in Vehicle.__dataclass_fields__}
-    missing = sorted(fields - data.keys())
+    missing = sorted(fields - data.keys() - _OPTIONAL.keys())
     if missing:
         raise VehicleError(f"{source}: missing field(s): {', '.join(missing)}")
     unknown = sorted(data.keys() - fields)
@@ -102,6 +107,13 @@ def vehicle_from_mapping(data: dict, source: str = "<mapping>") -> Vehicle:
             raise VehicleError(f"{source}: {key} must be > 0, got {value!r}")
         if value < 0:
             raise VehicleError(f"{source}: {key} must be >= 0, got {value!r}")
+        values[key] = float(value)
+    for key, bound in _OPTIONAL.items():
+        value = data.get(key)
+        if value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < bound:
+            raise VehicleError(f"{source}: {key} must be a number in (0, {bound:g}), got {value!r}")
         values[key] = float(value)
     inertia = data["inertia_kg_m2"]
     if (

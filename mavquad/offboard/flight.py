@@ -427,7 +427,12 @@ class Flight:
         if self.output_name == "attitude" and attitude_p is None:
             attitude_p = await self._before_take_off(read_attitude_p(self.client, ap))
         output = make_output(
-            self.output_name, self.link, self.vehicle, options.target_system, attitude_p
+            self.output_name,
+            self.link,
+            self.vehicle,
+            options.target_system,
+            1.0 / config.rate_hz,
+            attitude_p,
         )
         await self._before_take_off(self._start_at_autopilot_hover(output))
         self.recorder = CsvRecorder(self.log_dir / "flight.csv", FLIGHT_COLUMNS)

@@ -309,14 +309,17 @@ class AttitudeTargetOutput(Output):
 
 
 class RatesOutput(AttitudeTargetOutput):
-    """SET_ATTITUDE_TARGET: the predicted body rates, led by τ_m, and collective thrust."""
+    """SET_ATTITUDE_TARGET: the predicted body rates, led by τ_m (or by the vehicle's rate
+    loop delay less one period), and collective thrust."""
 
     name = "rates"
 
-    def __init__(self, link: MavLink, vehicle: Vehicle, target: int):
+    def __init__(self, link: MavLink, vehicle: Vehicle, target: int, period_s: float):
         super().__init__(link, vehicle, target)
-        # lead per unit torque: τ_m J⁻¹ (s / kg m²)
-        self.lead = vehicle.motor_time_constant_s / np.array(vehicle.inertia_kg_m2)
+        lead_s = vehicle.motor_time_constant_s
+        if vehicle.rate_loop_delay_s is not None:  # the rates one period ahead are predicted
+            lead_s = max(0.0, vehicle.rate_loop_delay_s - period_s)
+        self.lead = lead_s / np.array(vehicle.inertia_kg_m2)  # per unit torque (s / kg m²)
 
     def send(self, out: ControlOutput, time_us: int) -> None:
         self._send(time_us, _IGNORE_ATTITUDE, _IDENTITY, self.wanted(out), self.thrust(out))
@@ -336,8 +339,10 @@ class AttitudeOutput(RatesOutput):
 
     name = "attitude"
 
-    def __init__(self, link: MavLink, vehicle: Vehicle, target: int, attitude_p=None):
-        super().__init__(link, vehicle, target)
+    def __init__(
+        self, link: MavLink, vehicle: Vehicle, target: int, period_s: float, attitude_p=None
+    ):
+        super().__init__(link, vehicle, target, period_s)
         self.attitude_p = np.asarray(attitude_p or tuple(PX4_ATTITUDE_P.values()), dtype=float)
 
     def send(self, out: ControlOutput, time_us: int) -> None:
@@ -347,10 +352,14 @@ class AttitudeOutput(RatesOutput):
         self._send(time_us, _IGNORE_RATES, q, (0.0, 0.0, 0.0), self.thrust(out))
 
 
-def make_output(name: str, link: MavLink, vehicle: Vehicle, target: int, attitude_p=None) -> Output:
-    """The adapter called name (one of OUTPUTS) for vehicle, addressed to system target;
-    attitude_p: the autopilot's attitude P gains (roll, pitch, yaw; 1/s) for ``attitude``."""
+def make_output(
+    name: str, link: MavLink, vehicle: Vehicle, target: int, period_s: float, attitude_p=None
+) -> Output:
+    """The adapter called name (one of OUTPUTS) for vehicle, addressed to system target, for a
+    loop of period_s; attitude_p: the autopilot's attitude P gains (roll, pitch, yaw; 1/s) for
+    ``attitude``."""
     if name == AttitudeOutput.name:
-        return AttitudeOutput(link, vehicle, target, attitude_p)
-    kinds = {k.name: k for k in (ActuatorOutput, RatesOutput)}
-    return kinds[name](link, vehicle, target)
+        return AttitudeOutput(link, vehicle, target, period_s, attitude_p)
+    if name == RatesOutput.name:
+        return RatesOutput(link, vehicle, target, period_s)
+    return ActuatorOutput(link, vehicle, target)
