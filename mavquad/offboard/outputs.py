@@ -174,9 +174,9 @@ AUTOPILOTS = {
         params_bytewise=True,
         # EKF2's velocity in SIH disagrees with its own position by ~0.3 m/s (hover: mean vy
         # 0.34 m/s, dy/dt -0.02 m/s): ours comes from the positions (fused, even at 0.2 m/s,
-        # it pulled the demo's pattern RMSE to 116-229 mm). Its ODOMETRY in flight, less a
-        # local quadratic over 9 samples: position 1.1 mm, attitude 0.002 rad, rates 0.09
-        # rad/s; position at 2 mm (not 10) flew the demo's pattern at 42-45 mm (54-65 mm)
+        # it pulled the demo's pattern RMSE to 116-229 mm). Its ODOMETRY's noise in flight is
+        # at most 1.2-1.3 mm, 0.002-0.003 rad, 0.09 rad/s (tools/rate_loop_response.py);
+        # position at 2 mm (not 10) flew the demo's pattern at 42-45 mm (54-65 mm), by hand
         measured=MEASURED_POSE + (9, 10, 11),
         noise=NoiseLevels(position_m=0.002, attitude_rad=0.01, rate_radps=0.1),
         hover_thrust_param="MPC_THR_HOVER",  # set per airframe (0.5 by default)
