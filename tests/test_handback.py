@@ -67,8 +67,9 @@ def test_an_exception_in_the_telemetry_handler_hands_back(watched):
         "the telemetry handler raised RuntimeError: injected fault in the telemetry handler"
     )
     # the handler's error ended it (the reason above), not a telemetry timeout.  In lockstep
-    # the flight's clock stands still while the error is pending, so this bounds when the
-    # fault went in: at the first supervisor period (50 ms of wall time) past 3 s, 0.4 s of
+    # the sample it raised on is lost and the vehicle waits for that tick's setpoint, so the
+    # flight's clock mostly stands still while the error is pending: this bounds when the
+    # fault went in, at the first supervisor period (50 ms of wall time) past 3 s, 0.4 s of
     # flight time at lockstep's 8x (measured 3.19-3.64 s)
     assert 3.0 <= summary["ended_at_s"] < 4.5
     assert summary["handback"][:2] == [
