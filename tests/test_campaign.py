@@ -176,7 +176,9 @@ def test_scheduler_and_two_worker_processes_give_the_serial_rows(serial, tiny, c
 def test_a_sigkilled_worker_loses_no_flight_and_duplicates_none(serial, tiny, cluster, tmp_path):
     address, scheduler_file = cluster
     doomed = _start_worker(scheduler_file)
-    flights = 16
+    # 48 draws last 4-5 s on three workers: the rows' first part file is written only after
+    # FLUSH_S (2 s), so a shorter campaign can be over before anything is seen of it
+    flights = 48
     try:
         with distributed.Client(address, timeout=WAIT_S) as client:
             client.wait_for_workers(3, timeout=WAIT_S)
@@ -189,7 +191,6 @@ def test_a_sigkilled_worker_loses_no_flight_and_duplicates_none(serial, tiny, cl
                 stderr=subprocess.PIPE,
                 text=True,
             )
-            _wait(lambda: list((tmp_path / "flights").glob("part-*.parquet")), "the first rows")
             _wait(lambda: client.processing(doomed_address)[doomed_address], "a flight on it")
             assert campaign.poll() is None, "the campaign ended before the kill"
             doomed.send_signal(signal.SIGKILL)
