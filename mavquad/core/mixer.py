@@ -81,7 +81,7 @@ class Mixer:
         """
         thrusts = self.inverse @ wrench
         if self._fits(thrusts):
-            return np.clip(thrusts, self.thrust_min_n, self.thrust_max_n), False
+            return thrusts.clip(self.thrust_min_n, self.thrust_max_n), False
         without_yaw = self.inverse[:, :3] @ wrench[:3]
         per_yaw = self.inverse[:, 3] * wrench[3]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -89,7 +89,7 @@ class Mixer:
             share = room / per_yaw
         scale = float(np.clip(np.min(share, where=per_yaw != 0.0, initial=1.0), 0.0, 1.0))
         thrusts = without_yaw + scale * per_yaw
-        return np.clip(thrusts, self.thrust_min_n, self.thrust_max_n), True
+        return thrusts.clip(self.thrust_min_n, self.thrust_max_n), True
 
     def _fits(self, thrusts: np.ndarray) -> bool:
         """Within limits up to 0.1 % of full thrust: a QP solved to tolerance counts as inside."""

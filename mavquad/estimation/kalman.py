@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from mavquad.core.dynamics import NX, derivative, rk4_step
+from mavquad.core.dynamics import NU, NX, derivative, rk4_step
 from mavquad.core.frames import STATE_XY_PAIRS, rotation_body_to_ned, turn_xy_pairs, wrap_angle
 from mavquad.core.linear import DiscreteModel
 from mavquad.core.vehicle import Vehicle
@@ -52,7 +52,10 @@ class _Propagator:
         self._lag = slice(NX, model.nx)
         self._initial_wrench = initial_wrench
         if model.motor_lag:  # the rotor lag's own block of the model, taken out once
-            self._lag_a, self._lag_b = model.a[self._lag, self._lag], model.b[self._lag]
+            lag_a, lag_b = model.a[self._lag, self._lag], model.b[self._lag]
+            # diagonal (each wrench component lags alone): kept as floats, one per component
+            assert np.count_nonzero(lag_a) == np.count_nonzero(lag_b) == NU
+            self._lag_a, self._lag_b = np.diag(lag_a).tolist(), np.diag(lag_b).tolist()
 
     def _start_at(self, x: np.ndarray, state: np.ndarray) -> None:
         """x (the model state) at a measured state, the rotors delivering the initial wrench."""
@@ -60,25 +63,28 @@ class _Propagator:
         if self.model.motor_lag:
             x[self._lag] = self._initial_wrench
 
+    def lagged(self, delivered, wrench_command) -> list[float]:
+        """The wrench the rotors deliver one period on, from delivered toward a held command."""
+        return [
+            a * d + b * u
+            for a, b, d, u in zip(self._lag_a, self._lag_b, delivered, wrench_command, strict=True)
+        ]
+
     def predict(self, x: np.ndarray, force_ned: np.ndarray, wrench_command) -> np.ndarray:
         """The model state one period on under a held command and a constant force."""
-        model, lag = self.model, self._lag
-        x = x.copy()
-        if model.motor_lag:
-            delivered = x[lag].copy()
-            x[lag] = self._lag_a @ delivered + self._lag_b @ wrench_command
-            delivered = 0.5 * (delivered + x[lag])
-        else:
-            delivered = wrench_command
         # on Python floats: NumPy scalars would make each of RK4's steps several times slower
+        x, force = x.tolist(), force_ned.tolist()
+        command = list(map(float, wrench_command))
+        if self.model.motor_lag:
+            after = self.lagged(x[NX:], command)
+            delivered = [0.5 * (d + a) for d, a in zip(x[NX:], after, strict=True)]
+        else:
+            after, delivered = [], command
         mass, inertia = self.mass_kg, self.inertia
-        delivered, force = list(map(float, delivered)), list(map(float, force_ned))
-        x[:NX] = rk4_step(
-            lambda s, _: derivative(s, delivered, force, mass, inertia),
-            x[:NX].tolist(),
-            model.dt_s,
+        rigid = rk4_step(
+            lambda s, _: derivative(s, delivered, force, mass, inertia), x[:NX], self.model.dt_s
         )
-        return x
+        return np.array(rigid + after)
 
 
 class PassThroughEstimator(_Propagator):
@@ -109,8 +115,7 @@ class PassThroughEstimator(_Propagator):
         """(state estimate, force estimate) after a measurement (None: none arrived this tick,
         keep the last), given last tick's command."""
         if self.model.motor_lag:
-            lag = self._lag
-            self.x[lag] = self._lag_a @ self.x[lag] + self._lag_b @ wrench_command
+            self.x[self._lag] = self.lagged(self.x[self._lag].tolist(), wrench_command)
         if measurement is not None:
             self.position_innovation_m = float(np.linalg.norm(measurement[:3] - self.x[:3]))
             self.x[:NX] = measurement
@@ -184,10 +189,10 @@ class KalmanEstimator(_Propagator):
         nx = self.nx
         z = np.concatenate([self.predict(self.z[:nx], self.z[nx:], wrench_command), self.z[nx:]])
         if measurement is not None:
-            innovation = measurement[self.measured] - self.c @ z
+            innovation = measurement[self.measured] - z[self.measured]
             if self.yaw_row is not None:
                 innovation[self.yaw_row] = wrap_angle(innovation[self.yaw_row])
-            self.position_innovation_m = float(np.linalg.norm(innovation[self.position_rows]))
+            self.position_innovation_m = math.hypot(*innovation[self.position_rows].tolist())
             heading = z[5]
             innovation = turn_xy_pairs(innovation, self._measured_pairs, -heading)
             z = z + turn_xy_pairs(self.gain @ innovation, self._state_pairs, heading)

@@ -276,7 +276,7 @@ class ActuatorOutput(Output):
 
     def _controls(self, controls: np.ndarray, time_us: int) -> None:
         # the message's ranges (a saturated wrench is inside them but for rounding)
-        controls = np.clip(controls, _CONTROLS_MIN, 1.0)
+        controls = controls.clip(_CONTROLS_MIN, 1.0)
         padded = [*map(float, controls), 0.0, 0.0, 0.0, 0.0]
         self.link.send(
             self.link.mav.set_actuator_control_target_encode(

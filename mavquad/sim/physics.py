@@ -72,10 +72,10 @@ class Plant:
 
     def wrench(self, rotor_speed_radps=None) -> list[float]:
         """Body wrench (T, τx, τy, τz) the rotors make at the given (default: current) speeds."""
-        w = self.rotor_speed_radps if rotor_speed_radps is None else rotor_speed_radps
+        w0, w1, w2, w3 = self.rotor_speed_radps if rotor_speed_radps is None else rotor_speed_radps
         k = self._k_thrust
-        f = [k * wi * wi for wi in w]
-        return [r[0] * f[0] + r[1] * f[1] + r[2] * f[2] + r[3] * f[3] for r in self._mix]
+        f0, f1, f2, f3 = k * w0 * w0, k * w1 * w1, k * w2 * w2, k * w3 * w3
+        return [r0 * f0 + r1 * f1 + r2 * f2 + r3 * f3 for r0, r1, r2, r3 in self._mix]
 
     def wind_ned(self) -> tuple[float, float, float]:
         return (0.0, 0.0, 0.0) if self.wind is None else self.wind.velocity_ned(self.t_s)
@@ -86,27 +86,23 @@ class Plant:
         for _ in range(steps):
             self._step()
 
-    def _body_rates(self, x, wrench, wind) -> list[float]:
-        """Derivative of the rigid body under a rotor wrench, with air drag on airspeed."""
-        air = (x[6] - wind[0], x[7] - wind[1], x[8] - wind[2])
-        c = -self._drag * math.sqrt(air[0] * air[0] + air[1] * air[1] + air[2] * air[2])
-        drag = (c * air[0], c * air[1], c * air[2])
-        return derivative(x, wrench, drag, self._mass, self._inertia)
-
     def _step(self) -> None:
-        """One physics step: the rotors' exact lag, RK4 on the rigid body under their wrench."""
-        wind = self.wind_ned()
+        """One physics step: the rotors' exact lag, RK4 on the rigid body under their wrench
+        (at the step's start, middle and end) and quadratic drag on its airspeed."""
+        wind_x, wind_y, wind_z = self.wind_ned()
         start, command = self.rotor_speed_radps, self.rotor_speed_command_radps
-        half, end = (
-            [c + (w - c) * left for w, c in zip(start, command, strict=True)]
-            for left in self._lag_left
-        )
+        left_half, left_end = self._lag_left
+        half = [c + (w - c) * left_half for w, c in zip(start, command, strict=True)]
+        end = [c + (w - c) * left_end for w, c in zip(start, command, strict=True)]
         wrenches = {0.0: self.wrench(start), 0.5: self.wrench(half), 1.0: self.wrench(end)}
-        self.x = rk4_step(
-            lambda x, share: self._body_rates(x, wrenches[share], wind),
-            self.x,
-            self.physics_dt_s,
-        )
+        drag, mass, inertia = self._drag, self._mass, self._inertia
+
+        def rates(x, share):
+            air_x, air_y, air_z = x[6] - wind_x, x[7] - wind_y, x[8] - wind_z
+            c = -drag * math.sqrt(air_x * air_x + air_y * air_y + air_z * air_z)
+            return derivative(x, wrenches[share], (c * air_x, c * air_y, c * air_z), mass, inertia)
+
+        self.x = rk4_step(rates, self.x, self.physics_dt_s)
         self.rotor_speed_radps = end
         self.t_s += self.physics_dt_s
         self._ground_contact()
