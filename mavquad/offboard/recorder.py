@@ -11,32 +11,31 @@ FLUSH_PERIOD_S = 0.5
 class CsvRecorder:
     """Rows of floats appended to a CSV; handed to the OS at least every FLUSH_PERIOD_S.
 
-    Rows are kept as tuples and formatted only when flushed, so a control tick pays for an
-    append, not for text formatting.
+    Each row is formatted as it comes (one %-format, 8 µs for the flight's 41 columns, after
+    the tick's setpoint has left) into the file's buffer: formatting the half second's rows at
+    once held a 250 Hz loop up 4-5 ms twice a second, its only missed deadlines.
     """
 
     def __init__(self, path: str | Path, columns: tuple[str, ...], clock=time.monotonic):
         self.path = Path(path)
         self.clock = clock
         self.rows = 0
-        self._pending: list[tuple] = []
+        self._format = ",".join(["%.9g"] * len(columns)) + "\n"
         self._file = self.path.open("w")
         self._file.write(",".join(columns) + "\n")
         self._file.flush()
         self._flushed_s = clock()
 
     def append(self, row: tuple) -> None:
-        """Queue one row (len(columns) numbers); flushes if FLUSH_PERIOD_S has passed."""
-        self._pending.append(row)
+        """Write one row (len(columns) numbers); flushes if FLUSH_PERIOD_S has passed."""
+        self._file.write(self._format % row)
         self.rows += 1
         if self.clock() - self._flushed_s >= FLUSH_PERIOD_S:
             self.flush()
 
     def flush(self) -> None:
-        """Write the queued rows and hand them to the OS."""
-        self._file.writelines(",".join(f"{v:.9g}" for v in row) + "\n" for row in self._pending)
+        """Hand the rows written so far to the OS."""
         self._file.flush()
-        self._pending.clear()
         self._flushed_s = self.clock()
 
     def close(self) -> None:
