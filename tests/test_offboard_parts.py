@@ -378,6 +378,14 @@ def test_recorder_hands_rows_to_the_os_every_flush_period(tmp_path):
     recorder.close()
 
 
+def test_recorder_formats_each_row_as_it_comes(tmp_path):
+    """No flush formats a backlog (half a second's rows at once held a 250 Hz loop up 4-5 ms):
+    a row that is no numbers fails in its own append, not in a flush later."""
+    recorder = CsvRecorder(tmp_path / "flight.csv", ("t", "x"), Clock())
+    with pytest.raises(TypeError):
+        recorder.append(("not a number", 1.0))
+
+
 def test_state_log_says_and_keeps_each_transition_once():
     said, now = [], [10.0]
     states = StateLog(said.append, clock=lambda: now[0])
