@@ -1,6 +1,6 @@
 """Benchmark `mavquad fly` against a real `mavquad-sitl` over UDP on 127.0.0.1; prints JSON.
 
-    python tools/bench_loop.py --json            # full run (about 3 minutes)
+    python tools/bench_loop.py --json            # full run (about 3.5 minutes)
     python tools/bench_loop.py --json --quick    # a fast check (about 40 s)
     python tools/bench_loop.py --markdown --from-json run.json   # the README's table
 
@@ -350,7 +350,9 @@ def main() -> int:
     parser.add_argument("--json", action="store_true", help="print JSON only")
     parser.add_argument("--quick", action="store_true", help="short runs, for a fast check")
     parser.add_argument("--seconds", type=float, default=60.0, help="the 100 Hz flight, s")
-    parser.add_argument("--rates", default="100,150,200,250,300", help="loop rates to try, Hz")
+    parser.add_argument(
+        "--rates", default="100,150,200,250,300,400,500", help="loop rates to try, Hz"
+    )
     parser.add_argument("--rate-seconds", type=float, default=15.0, help="each rate's flight")
     parser.add_argument("--lockstep-seconds", type=float, default=20.0)
     parser.add_argument("--markdown", action="store_true", help="print the README's table")
