@@ -268,7 +268,7 @@ def test_setpoints_on_our_clock_and_a_vehicle_booted_long_before_identify_the_sa
     SET_ATTITUDE_TARGET mavquad's own clock (from 0 at the first): identified by the tlog's
     wall stamps, the rate loop's fit is the one of the same flight on one clock.  The flight:
     the default vehicle's step through mavquad-sitl's px4 profile (rates), lockstep (~10 s;
-    measured roll and pitch lag 4.5 and 5.9 ms, fit 0.96)."""
+    measured in nine flights: dead time 10 ms, lag 1-10 ms, fit 0.96-0.97)."""
     log_dir, _ = _fly(tmp_path, "px4-step", "default", "step", profile="px4", plant="default")
     first = {}
 
@@ -285,8 +285,13 @@ def test_setpoints_on_our_clock_and_a_vehicle_booted_long_before_identify_the_sa
     same, other = identify_module.identify(log_dir, base), identify_module.identify(restamped, base)
     assert other.output == "rates" and set(other.axes) == set(same.axes) >= {"roll", "pitch"}
     for axis, fitted in same.axes.items():
-        assert other.axes[axis].lag_s == pytest.approx(fitted.lag_s, rel=1e-6)
-        assert other.axes[axis].fit > 0.8
+        # dead time and lag trade against each other on the tick grid (a lag at its 1 ms
+        # bound beside one more dead tick fits about as well), so a rounding of the clocks
+        # can move the fit from one to the other: their sum is what is identified
+        found = other.axes[axis]
+        delay_s = found.dead_time_s + found.lag_s
+        assert delay_s == pytest.approx(fitted.dead_time_s + fitted.lag_s, abs=2e-3)
+        assert found.fit == pytest.approx(fitted.fit, abs=0.01) and found.fit > 0.8
     assert other.hover_share == same.hover_share
 
 
