@@ -140,7 +140,7 @@ class KalmanEstimator(_Propagator):
         self.nx = nx
         f = np.block([[model.a, model.e], [np.zeros((3, nx)), np.eye(3)]])
         self.measured = np.array(measured)
-        self.c = np.eye(n)[self.measured]
+        c = np.eye(n)[self.measured]  # the measured rows of (x, d)
         rows = {int(i): row for row, i in enumerate(self.measured)}
         self.yaw_row = rows.get(5)
         self.position_rows = [rows[i] for i in range(3) if i in rows]
@@ -154,8 +154,8 @@ class KalmanEstimator(_Propagator):
         process[:NX] = 1e-6  # model error per step, kept small: d is where it should go
         process[NX:nx] = 1e-4
         process[nx:] = noise.force_walk_n_per_sqrt_s**2 * model.dt_s
-        p = solve_discrete_are(f.T, self.c.T, np.diag(process), np.diag(sigmas**2))
-        self.gain = p @ self.c.T @ np.linalg.inv(self.c @ p @ self.c.T + np.diag(sigmas**2))
+        p = solve_discrete_are(f.T, c.T, np.diag(process), np.diag(sigmas**2))
+        self.gain = p @ c.T @ np.linalg.inv(c @ p @ c.T + np.diag(sigmas**2))
         self.z = np.zeros(n)
         self.position_innovation_m = 0.0  # |measured - predicted position| of the latest update
         self.reset(np.zeros(NX) if initial_state is None else initial_state)
