@@ -19,6 +19,7 @@ from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
 
+from fastcrc.crc16 import mcrf4xx
 from pymavlink.dialects.v20 import common as mavlink2
 from pymavlink.dialects.v20.common import MAVLink_message
 
@@ -53,13 +54,6 @@ def _frame_size(buf: bytearray, pos: int) -> int:
     if buf[pos] == _V1:
         return 8 + buf[pos + 1]
     return 12 + buf[pos + 1] + (13 if buf[pos + 2] & _SIGNED else 0)
-
-
-def _crc_ok(frame: bytearray, crc_extra: int) -> bool:
-    """The frame's checksum matches (MAVLink 1 or 2, signed or not)."""
-    end = len(frame) - 2 - (13 if frame[0] == _V2 and frame[2] & _SIGNED else 0)
-    crc = mavlink2.x25crc(frame[1:end] + bytes((crc_extra,))).crc
-    return crc == frame[end] | frame[end + 1] << 8
 
 
 class _Codec(mavlink2.MAVLink):
@@ -202,50 +196,59 @@ class MavLink:
         a header cannot swallow the good frame behind it. A datagram gets MAX_RESYNCS tries:
         junk made of start markers would otherwise cost a decode attempt per byte.
         """
-        self.stats.rx_bytes += len(data)
+        stats = self.stats
+        stats.rx_bytes += len(data)
         buf += data
+        size = len(buf)
         pos, resyncs = 0, 0
-        while pos < len(buf):
+        while pos < size:
             match = _MAGIC.search(buf, pos)
-            start = match.start() if match else len(buf)
-            self.stats.rx_junk_bytes += start - pos
+            start = match.start() if match else size
+            stats.rx_junk_bytes += start - pos
             pos = start
-            if pos == len(buf):
+            if pos == size:
                 break
             end = pos + _frame_size(buf, pos)
-            if end > len(buf) and not final:
+            if end > size and not final:
                 break  # wait for the rest of this frame
-            if end <= len(buf) and self._decode(buf[pos:end], source):
+            if end <= size and self._decode(buf, pos, end, source):
                 pos = end
             elif final and (resyncs := resyncs + 1) >= MAX_RESYNCS:
-                self.stats.rx_junk_bytes += len(buf) - pos
-                pos = len(buf)
+                stats.rx_junk_bytes += size - pos
+                pos = size
             else:
-                self.stats.rx_junk_bytes += 1
+                stats.rx_junk_bytes += 1
                 pos += 1
         del buf[:pos]
 
-    def _decode(self, frame: bytearray, source: tuple | None) -> bool:
-        """Decode one candidate frame, deliver or count it; False if it was not a real frame."""
+    def _decode(self, buf: bytearray, pos: int, end: int, source: tuple | None) -> bool:
+        """Decode the candidate frame buf[pos:end], deliver or count it; False if it was not a
+        real frame. The header and the checksum are checked in place, before anything is
+        copied or handed to pymavlink (which is slower to say no)."""
         stats = self.stats
-        v2 = frame[0] == _V2
-        if v2 and frame[2] & ~_SIGNED:
+        v1 = buf[pos] == _V1
+        if not v1 and buf[pos + 2] & ~_SIGNED:
             stats.rx_other_errors += 1  # unknown incompat flag
             return False
-        kind = _MESSAGES.get(frame[7] | frame[8] << 8 | frame[9] << 16 if v2 else frame[5])
+        kind = _MESSAGES.get(
+            buf[pos + 5] if v1 else buf[pos + 7] | buf[pos + 8] << 8 | buf[pos + 9] << 16
+        )
         if kind is None:
             stats.rx_unknown_id += 1
             return False  # no CRC extra to check it with: rescan its bytes
-        if not _crc_ok(frame, kind.crc_extra):  # before pymavlink, which is slower to say no
+        crc_end = end - 2 - (0 if v1 or not buf[pos + 2] & _SIGNED else 13)
+        crc = mcrf4xx(kind.crc_extra.to_bytes(1), mcrf4xx(buf[pos + 1 : crc_end], 0xFFFF))
+        if crc != buf[crc_end] | buf[crc_end + 1] << 8:
             stats.rx_bad_crc += 1
             return False
+        frame = buf[pos:end]
         try:
             msg = self.mav.decode(frame)
         except mavlink2.MAVError as exc:
             if exc.message != "Invalid signature":  # the CRC passed above: something else
                 stats.rx_other_errors += 1
                 return False
-            if frame[0] == _V1:
+            if v1:
                 stats.rx_mavlink1 += 1
             elif frame[2] & _SIGNED:
                 stats.rx_bad_signature += 1
@@ -256,7 +259,7 @@ class MavLink:
         except Exception:
             stats.rx_other_errors += 1
             return False
-        if frame[0] == _V1:
+        if v1:
             stats.rx_mavlink1 += 1
             return True
         stats.rx_packets += 1
