@@ -402,23 +402,16 @@ def test_state_log_says_and_keeps_each_transition_once():
 
 
 def test_the_autopilots_estimator_noise_applies_unless_the_settings_give_their_own(tmp_path):
-    """PX4's EKF2 noise (its ODOMETRY) over the defaults; ArduPilot's velocity not fused over
-    rates but fused over attitude; a settings file's [noise] over either."""
+    """PX4's EKF2 noise (its ODOMETRY) over the defaults; a settings file's [noise] over it."""
     px4 = autopilot_for(mavlink2.MAV_AUTOPILOT_PX4)
     ardupilot = autopilot_for(mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
     defaults = ControllerConfig()
-    for output in ("rates", "attitude"):
-        assert estimator_settings(defaults, px4, True, output) == {
-            "noise": px4.noise,
-            "measured": px4.measured,
-        }
-    assert estimator_settings(defaults, px4, False, "rates") == {}  # no EKF2 samples
-    assert estimator_settings(defaults, ardupilot, False, "rates") == {
-        "measured": (0, 1, 2, 3, 4, 5, 9, 10, 11)  # no velocity
+    assert estimator_settings(defaults, px4, odometry_seen=True) == {
+        "noise": px4.noise,
+        "measured": px4.measured,
     }
-    assert estimator_settings(defaults, ardupilot, False, "attitude") == {}
-    assert estimator_settings(defaults, ardupilot, True, "rates") == {}  # not its samples
+    assert estimator_settings(defaults, px4, odometry_seen=False) == {}  # no EKF2 samples
+    assert estimator_settings(defaults, ardupilot, odometry_seen=True) == {}
     path = tmp_path / "mine.toml"
     path.write_text("[noise]\nposition_m = 0.007\n")
-    for ap in (px4, ardupilot):
-        assert estimator_settings(load_controller_config(path), ap, ap.odometry, "rates") == {}
+    assert estimator_settings(load_controller_config(path), px4, odometry_seen=True) == {}

@@ -156,19 +156,14 @@ TAKEOVER_S = 3.0  # the plan holds where the vehicle was taken over this long: t
 FAULTS = ("telemetry", "nan-command")  # --inject-fault KIND@SECONDS (flight time)
 
 
-def estimator_settings(
-    config: ControllerConfig, ap: Autopilot, odometry_seen: bool, output_name: str
-) -> dict:
-    """The noise our estimator assumes and the states it fuses, over config's: the autopilot
-    estimator's own, where its samples came as the entry expects them (PX4's EKF2 over
-    ODOMETRY), flying over output_name; none if config has its own [noise] or measured."""
+def estimator_settings(config: ControllerConfig, ap: Autopilot, odometry_seen: bool) -> dict:
+    """The noise our estimator assumes and what it fuses, over config's: the autopilot's
+    estimator's own where its ODOMETRY came (PX4's EKF2), unless config has its own [noise]."""
     defaults = ControllerConfig()
     untold = config.noise == defaults.noise and config.measured == defaults.measured
-    if not untold or odometry_seen != ap.odometry:
-        return {}
-    settings = {} if ap.noise is None else {"noise": ap.noise}
-    measured = ap.measured_over.get(output_name, ap.measured)
-    return settings if measured is None else {**settings, "measured": measured}
+    if untold and odometry_seen and ap.noise is not None:
+        return {"noise": ap.noise, "measured": ap.measured}
+    return {}
 
 
 class Flight:
@@ -425,7 +420,7 @@ class Flight:
         self.config = config = replace(
             self.config,
             floor_altitude_m=-(self.home[2] + LANDING_BELOW_M),
-            **estimator_settings(self.config, ap, self.telemetry.odometry_seen, self.output_name),
+            **estimator_settings(self.config, ap, self.telemetry.odometry_seen),
         )
         self.mission = self._mission(first.state[5])
         attitude_p = options.attitude_p

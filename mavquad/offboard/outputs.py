@@ -48,7 +48,7 @@ Both: pre-arm readiness is SYS_STATUS health bit MAV_SYS_STATUS_PREARM_CHECK.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
@@ -117,8 +117,6 @@ class Autopilot:
     params_bytewise: bool = False  # integer parameters come bit-cast in PARAM_VALUE
     noise: NoiseLevels | None = None  # of its estimates, for our estimator (None: the default)
     measured: tuple[int, ...] | None = None  # states our estimator fuses (None: all)
-    # what it fuses over one output, where that differs from `measured` (output -> states)
-    measured_over: dict[str, tuple[int, ...]] = field(default_factory=dict)
     # its own hover thrust (normalized), the first guess before ours is learned in flight
     hover_thrust_param: str | None = None
 
@@ -202,12 +200,6 @@ AUTOPILOTS = {
         lands_itself=True,  # LAND disarms ~2.4 s after touchdown; a disarm in flight FAILS
         required_bits=("GUID_OPTIONS", 8),  # bit 3: SET_ATTITUDE_TARGET thrust is thrust
         hover_thrust_param="MOT_THST_HOVER",  # learned in flight (MOT_HOVER_LEARN 2)
-        # Its EKF's velocity is biased in hover (vy -25 to -31 mm/s where dy/dt is -1 to
-        # -4): fused, it holds the vehicle 20-25 mm off in y, and the step took 4.0-4.7 s to
-        # settle there. Over rates, not fusing it flew the helix at 1.0 cm (1.6-1.7) and
-        # settled in 2.1-2.2 s; over attitude the LQR needs its damping (without it, it swung
-        # into the guard at 66 deg of tilt), so there it stays fused.
-        measured_over={"rates": MEASURED_POSE + (9, 10, 11)},
     ),
 }
 
