@@ -40,6 +40,7 @@ class Commander:
         self.resumable = False  # generic: a returning stream may take over this HOLD/LAND
         self.takeoff_z_ned_m = 0.0
         self.land_detected = False  # read in LAND only: on the ground for --land-detect-s
+        self.flown = False  # armed off the ground since it was last disarmed
         self.messages: list[tuple[int, str]] = []
         self._last_setpoint_s: float | None = None
         self._stream_start_s = 0.0
@@ -97,10 +98,15 @@ class Commander:
         self._say(INFO, "Armed")
         return ACCEPTED, None
 
+    @property
+    def detects_landing(self) -> bool:
+        """Its land detector works (--land-undetected: not once it has flown)."""
+        return not (self.config.land_undetected and self.flown)
+
     def disarm(self, t_s: float, on_ground: bool, force: bool) -> tuple[int, str | None]:
         if not self.armed:
             return ACCEPTED, None
-        if not on_ground and not force:
+        if not (on_ground and self.detects_landing) and not force:
             return self.profile.disarm_in_air_result, "Disarming denied: not landed"
         self._disarm(t_s, "Disarmed" if on_ground else "Disarmed in flight (forced)")
         return ACCEPTED, None
@@ -153,6 +159,7 @@ class Commander:
                 self._ground_since_s = t_s
         else:
             self._ground_since_s = None
+            self.flown = self.flown or self.armed
         if not self.armed:
             if self.mode == Mode.EXTERNAL and not self.stream_fresh(t_s):
                 self._enter(Mode.IDLE, t_s)
@@ -178,9 +185,10 @@ class Commander:
                 self._say(CRITICAL, "Failsafe: landing")
         elif mode == Mode.LAND:
             landed_s = 0.0 if self._ground_since_s is None else t_s - self._ground_since_s
-            self.land_detected = landed_s >= self.config.land_detect_s
+            self.land_detected = landed_s >= self.config.land_detect_s and self.detects_landing
             disarm_s = self.config.land_detect_s + (self.profile.disarm_after_land_s or 0.0)
-            if landed_s >= disarm_s and not self.config.never_disarm:
+            detected = self.land_detected and landed_s >= disarm_s
+            if detected and not self.config.never_disarm:
                 self._disarm(t_s, "Landed, disarmed")
         elif mode == Mode.TAKEOFF and z_ned_m <= self.takeoff_z_ned_m + TAKEOFF_REACHED_M:
             self._enter(Mode.HOLD, t_s)
@@ -202,7 +210,7 @@ class Commander:
             self._idle_since_s = t_s
 
     def _disarm(self, t_s: float, reason: str) -> None:
-        self.armed = False
+        self.armed = self.flown = False
         self.failsafe = self.resumable = False
         if self.profile.setpoints_take_over or self.mode != Mode.EXTERNAL:
             self._enter(Mode.IDLE, t_s)

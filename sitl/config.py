@@ -102,6 +102,12 @@ class SitlConfig:
     refuse_land: bool = _opt(False, "fault: answer every commanded LAND with DENIED")
     ignore_land: bool = _opt(False, "fault: never answer (nor act on) a commanded LAND")
     never_disarm: bool = _opt(False, "fault: a landing never disarms by itself")
+    land_undetected: bool = _opt(
+        False,
+        "fault: once flown, its land detector never fires: no landing disarms, it never says "
+        "it is on the ground while armed, and it refuses a disarm not forced (ArduPilot after "
+        "a hard landing)",
+    )
     wind: dict = field(default_factory=dict, metadata={"table": True})
     noise: dict = field(default_factory=dict, metadata={"table": True})
 

@@ -167,7 +167,7 @@ class Simulator:
         detector = self.profile.disarm_after_land_s is not None  # px4: ON_GROUND once detected
         if mode == Mode.LAND and detector and not self.commander.land_detected:
             return mavlink2.MAV_LANDED_STATE_LANDING
-        if self.plant.on_ground:
+        if self.plant.on_ground and self.commander.detects_landing:
             return mavlink2.MAV_LANDED_STATE_ON_GROUND
         if mode == Mode.LAND:
             return mavlink2.MAV_LANDED_STATE_LANDING
