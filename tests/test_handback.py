@@ -1,7 +1,8 @@
 """The hand-back ladder against `mavquad-sitl` autopilots that will not land: LAND refused,
-LAND unanswered, a landing that never disarms; an exception in the telemetry handler, a
-non-finite command, SIGQUIT in the hand-back.  Each ends with the vehicle landed and disarmed
-(SIGQUIT: disarmed), the documented exit status and the reason in summary.json.
+LAND unanswered, a landing that never disarms, a land detector that never fires; an
+exception in the telemetry handler, a non-finite command, SIGQUIT in the hand-back.  Each
+ends with the vehicle landed and disarmed (SIGQUIT: disarmed), the documented exit status and
+the reason in summary.json.
 
 Lockstep: the flights are the same on a loaded host (the SITL's time waits for our setpoints;
 once they stop, it runs on after its lockstep timeout).  The SITL's px4 profile ends a flight
@@ -53,6 +54,22 @@ def test_a_landing_that_never_disarms_is_disarmed_on_the_ground(watched):
     summary = flight.summary()
     assert summary["landed_by"] == "autopilot"
     assert "on the ground 5 s and still armed: disarming" in summary["handback"]
+    landed_and_disarmed(flight)
+
+
+def test_a_land_detector_that_never_fires_is_forced_to_disarm_on_the_ground(watched):
+    """As ArduPilot after a hard landing: its LAND never ends and every disarm is refused as
+    in flight; mavquad lands it itself and forces the disarm once it rests on the ground."""
+    flight = watched(*PX4, "--land-undetected")
+    assert flight.run(*HOVER) == 0, flight.stderr()
+    summary = flight.summary()
+    assert summary["landed_by"] == "mavquad"
+    assert "on the ground 5 s and still armed: disarming" in summary["handback"]
+    assert summary["handback"][-2:] == [
+        "our landing: disarm refused: MAV_RESULT_TEMPORARILY_REJECTED: the vehicle is armed; "
+        "resting on the ground: forcing the disarm",
+        "mavquad landed and disarmed the vehicle",
+    ]
     landed_and_disarmed(flight)
 
 

@@ -6,7 +6,8 @@ climbs this ladder: the autopilot's hold mode to brake (a hand-back), then its L
 each answered within LAND_ANSWER_S, backoff doubling from LAND_BACKOFF_S), waiting for it to
 land and disarm the vehicle (on the ground and still armed LANDED_TIMEOUT_S later: disarmed);
 LAND refused, unanswered or not landing: our own controller lands it from where it is and
-disarms on the ground; that failing too, LAND again every LAND_RETRY_S.  It returns only once
+disarms on the ground (forced, if the autopilot refuses while our landing rests it there);
+that failing too, LAND again every LAND_RETRY_S.  It returns only once
 the vehicle is disarmed: SIGQUIT and a lost link end it sooner, raised by the supervisor's
 waits (`Waits.watch_for`).
 """
@@ -194,7 +195,7 @@ class HandBack:
             waits.step(f"our landing did not touch down within {OWN_LANDING_TIMEOUT_S:g} s")
         try:
             if telemetry.armed:
-                await waits.disarm(force=False, patience_s=LANDED_TIMEOUT_S)
+                await self._disarm_on_the_ground(landed)
                 await waits.watch_for(ARM_TIMEOUT_S, lambda: not telemetry.armed)
         except FlightError as exc:
             waits.step(f"our landing: {exc}")
@@ -203,3 +204,16 @@ class HandBack:
             loop.stop()
         waits.step("mavquad landed and disarmed the vehicle")
         return True
+
+    async def _disarm_on_the_ground(self, touched_down: bool) -> None:
+        """Disarm after our landing; refused while our landing rests it on the ground (an
+        autopilot whose land detector has not fired, as ArduPilot's after a hard landing),
+        forced: our controller has pushed it into the ground, so it cannot be flying."""
+        waits = self.waits
+        try:
+            await waits.disarm(force=False, patience_s=LANDED_TIMEOUT_S)
+        except FlightError as exc:
+            if not (touched_down and self.telemetry.on_ground(self.ground_z_ned)):
+                raise
+            waits.step(f"our landing: {exc}; resting on the ground: forcing the disarm")
+            await waits.disarm(force=True)
