@@ -1,5 +1,7 @@
 """The Kalman filter finds a constant external force; delay compensation restores tracking."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -8,6 +10,7 @@ from mavquad.control.config import ControllerConfig
 from mavquad.core.dynamics import hover_wrench
 from mavquad.core.vehicle import load_vehicle
 from mavquad.estimation.delay import DelayCompensator
+from mavquad.estimation.kalman import NoiseLevels
 from mavquad.planning.trajectories import Helix, Hover
 from mavquad.sim.physics import Plant
 from mavquad.sim.runner import fly
@@ -99,3 +102,22 @@ def test_a_round_trip_longer_than_the_horizon_cap_still_fuses_every_measurement(
     assert compensator.dropped == 0 and compensator.tick == 25
     # asked for tick 29 + 4 = 33, predicted 5 ticks past the newest measurement (25) only
     assert x[0] == pytest.approx(speed_mps * 30 * dt, abs=0.3 * speed_mps * dt)
+
+
+@pytest.mark.parametrize("walk", [0.0, 0.02])
+def test_a_biased_velocity_is_told_from_the_motion_by_its_bias_state(walk):
+    """A vehicle at rest whose measured velocity reads -30 mm/s in y (as ArduPilot's EKF in
+    hover): with a bias state the filter holds it still where it is (the bias takes the
+    -30 mm/s: -29.9 after 3 s, vy 0.09 mm/s); without one it believes the velocity, and the
+    position drifts off against its own measurement (-1.3 mm after 3 s, vy -29.8 mm/s)."""
+    noise = NoiseLevels(velocity_bias_walk_mps_per_sqrt_s=walk)
+    estimator = replace(CONFIG, noise=noise).build_estimator(VEHICLE, np.zeros(12))
+    measured = np.zeros(12)
+    measured[7] = -0.03
+    for _ in range(300):
+        state, _ = estimator.update(measured, HOVER)
+    if walk:
+        assert abs(state[7]) < 1e-3 and abs(state[1]) < 1e-4
+        assert estimator.z[-3:] == pytest.approx([0.0, -0.03, 0.0], abs=1e-3)
+    else:
+        assert state[7] < -0.01 and state[1] < -1e-3

@@ -402,7 +402,8 @@ def test_state_log_says_and_keeps_each_transition_once():
 
 
 def test_the_autopilots_estimator_noise_applies_unless_the_settings_give_their_own(tmp_path):
-    """PX4's EKF2 noise (its ODOMETRY) over the defaults; a settings file's [noise] over it."""
+    """PX4's EKF2 noise (its ODOMETRY) and ArduPilot's velocity bias over the defaults; a
+    settings file's [noise] over either."""
     px4 = autopilot_for(mavlink2.MAV_AUTOPILOT_PX4)
     ardupilot = autopilot_for(mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
     defaults = ControllerConfig()
@@ -411,7 +412,11 @@ def test_the_autopilots_estimator_noise_applies_unless_the_settings_give_their_o
         "measured": px4.measured,
     }
     assert estimator_settings(defaults, px4, odometry_seen=False) == {}  # no EKF2 samples
-    assert estimator_settings(defaults, ardupilot, odometry_seen=True) == {}
+    assert estimator_settings(defaults, ardupilot, odometry_seen=False) == {
+        "noise": ardupilot.noise,  # its velocity's bias estimated
+        "measured": defaults.measured,
+    }
+    assert estimator_settings(defaults, ardupilot, odometry_seen=True) == {}  # not its samples
     path = tmp_path / "mine.toml"
     path.write_text("[noise]\nposition_m = 0.007\n")
     assert estimator_settings(load_controller_config(path), px4, odometry_seen=True) == {}

@@ -35,6 +35,8 @@ class NoiseLevels:
     velocity_mps: float = 0.02
     rate_radps: float = 0.02
     force_walk_n_per_sqrt_s: float = 4.0
+    # > 0: the measured velocity carries a bias of its own, a random walk this fast (a state)
+    velocity_bias_walk_mps_per_sqrt_s: float = 0.0
 
     def measurement_sigmas(self) -> np.ndarray:
         return np.repeat(
@@ -136,24 +138,33 @@ class KalmanEstimator(_Propagator):
     ):
         super().__init__(vehicle, model, initial_wrench)
         nx = model.nx
-        n = nx + 3
+        rows = {int(i): row for row, i in enumerate(measured)}
+        self.velocity_rows = [rows[i] for i in (6, 7, 8) if i in rows]
+        biased = noise.velocity_bias_walk_mps_per_sqrt_s > 0 and len(self.velocity_rows) == 3
+        nb = 3 if biased else 0
+        n = nx + 3 + nb
         self.nx = nx
-        f = np.block([[model.a, model.e], [np.zeros((3, nx)), np.eye(3)]])
+        f = np.eye(n)
+        f[:nx, :nx], f[:nx, nx : nx + 3] = model.a, model.e
         self.measured = np.array(measured)
-        c = np.eye(n)[self.measured]  # the measured rows of (x, d)
-        rows = {int(i): row for row, i in enumerate(self.measured)}
+        c = np.eye(n)[self.measured]  # the measured rows of (x, d, b)
+        if biased:
+            c[self.velocity_rows, nx + 3 :] = np.eye(3)  # measured velocity = v + b
+        else:
+            self.velocity_rows = []
         self.yaw_row = rows.get(5)
         self.position_rows = [rows[i] for i in range(3) if i in rows]
         # horizontal pairs to turn into the heading frame: measured, and of the whole (x̂, d̂)
         self._measured_pairs = [
             rows[i] for i in STATE_XY_PAIRS if i in rows and rows.get(i + 1) == rows[i] + 1
         ]
-        self._state_pairs = (*STATE_XY_PAIRS, nx)
+        self._state_pairs = (*STATE_XY_PAIRS, nx) + ((nx + 3,) if biased else ())
         sigmas = noise.measurement_sigmas()[self.measured]
         process = np.zeros(n)
         process[:NX] = 1e-6  # model error per step, kept small: d is where it should go
         process[NX:nx] = 1e-4
-        process[nx:] = noise.force_walk_n_per_sqrt_s**2 * model.dt_s
+        process[nx : nx + 3] = noise.force_walk_n_per_sqrt_s**2 * model.dt_s
+        process[nx + 3 :] = noise.velocity_bias_walk_mps_per_sqrt_s**2 * model.dt_s
         p = solve_discrete_are(f.T, c.T, np.diag(process), np.diag(sigmas**2))
         self.gain = p @ c.T @ np.linalg.inv(c @ p @ c.T + np.diag(sigmas**2))
         self.z = np.zeros(n)
@@ -167,7 +178,7 @@ class KalmanEstimator(_Propagator):
 
     def estimate(self):
         """(x̂, d̂) as they stand."""
-        return self.z[: self.nx], self.z[self.nx :]
+        return self.z[: self.nx], self.z[self.nx : self.nx + 3]
 
     def rescale_thrust(self, ratio: float, command_thrust_n: float) -> None:
         """From now on the vehicle delivers ratio times the thrust per command (its hover
@@ -181,15 +192,19 @@ class KalmanEstimator(_Propagator):
             thrust_n = z[NX]
             z[NX] /= ratio
         body_down_ned = rotation_body_to_ned(*z[3:6])[:, 2]
-        z[self.nx :] -= thrust_n * (1.0 - 1.0 / ratio) * body_down_ned
+        z[self.nx : self.nx + 3] -= thrust_n * (1.0 - 1.0 / ratio) * body_down_ned
 
     def update(self, measurement: np.ndarray | None, wrench_command: np.ndarray):
         """Predict over one period with last tick's command, correct with this measurement
         (None: none arrived this tick, predict only); returns (x̂, d̂)."""
         nx = self.nx
-        z = np.concatenate([self.predict(self.z[:nx], self.z[nx:], wrench_command), self.z[nx:]])
+        z = np.concatenate(
+            [self.predict(self.z[:nx], self.z[nx : nx + 3], wrench_command), self.z[nx:]]
+        )
         if measurement is not None:
             innovation = measurement[self.measured] - z[self.measured]
+            if self.velocity_rows:
+                innovation[self.velocity_rows] -= z[nx + 3 :]
             if self.yaw_row is not None:
                 innovation[self.yaw_row] = wrap_angle(innovation[self.yaw_row])
             self.position_innovation_m = math.hypot(*innovation[self.position_rows].tolist())
@@ -197,4 +212,4 @@ class KalmanEstimator(_Propagator):
             innovation = turn_xy_pairs(innovation, self._measured_pairs, -heading)
             z = z + turn_xy_pairs(self.gain @ innovation, self._state_pairs, heading)
         self.z = z
-        return z[:nx], z[nx:]
+        return z[:nx], z[nx : nx + 3]

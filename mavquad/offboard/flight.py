@@ -157,12 +157,13 @@ FAULTS = ("telemetry", "nan-command")  # --inject-fault KIND@SECONDS (flight tim
 
 
 def estimator_settings(config: ControllerConfig, ap: Autopilot, odometry_seen: bool) -> dict:
-    """The noise our estimator assumes and what it fuses, over config's: the autopilot's
-    estimator's own where its ODOMETRY came (PX4's EKF2), unless config has its own [noise]."""
+    """The noise our estimator assumes and what it fuses, over config's: the autopilot's own,
+    where its samples came as its entry expects (PX4's EKF2 over ODOMETRY, ArduPilot's over
+    ATTITUDE and LOCAL_POSITION_NED), unless config has its own [noise]."""
     defaults = ControllerConfig()
     untold = config.noise == defaults.noise and config.measured == defaults.measured
-    if untold and odometry_seen and ap.noise is not None:
-        return {"noise": ap.noise, "measured": ap.measured}
+    if untold and odometry_seen == ap.odometry and ap.noise is not None:
+        return {"noise": ap.noise, "measured": ap.measured or defaults.measured}
     return {}
 
 

@@ -200,6 +200,11 @@ AUTOPILOTS = {
         lands_itself=True,  # LAND disarms ~2.4 s after touchdown; a disarm in flight FAILS
         required_bits=("GUID_OPTIONS", 8),  # bit 3: SET_ATTITUDE_TARGET thrust is thrust
         hover_thrust_param="MOT_THST_HOVER",  # learned in flight (MOT_HOVER_LEARN 2)
+        # Its EKF's velocity is biased in hover (vy -25 to -31 mm/s where dy/dt is -1 to -4),
+        # which held the vehicle 20-25 mm off in y (the step settled there in 4.0-4.7 s).
+        # Not fused, the default vehicle file's step swung into the guard (2 flights of 4):
+        # it is fused for its damping, with a bias of its own that the positions show.
+        noise=NoiseLevels(velocity_bias_walk_mps_per_sqrt_s=0.02),
     ),
 }
 
