@@ -139,22 +139,19 @@ class KalmanEstimator(_Propagator):
         super().__init__(vehicle, model, initial_wrench)
         nx = model.nx
         rows = {int(i): row for row, i in enumerate(measured)}
-        self.velocity_rows = [rows[i] for i in (6, 7, 8) if i in rows]
-        biased = noise.velocity_bias_walk_mps_per_sqrt_s > 0 and len(self.velocity_rows) == 3
-        nb = 3 if biased else 0
-        n = nx + 3 + nb
+        velocity_rows = [rows[i] for i in (6, 7, 8) if i in rows]
+        biased = noise.velocity_bias_walk_mps_per_sqrt_s > 0 and len(velocity_rows) == 3
+        self.velocity_rows = velocity_rows if biased else []  # those that carry the bias b
+        n = nx + (6 if biased else 3)
         self.nx = nx
         f = np.eye(n)
         f[:nx, :nx], f[:nx, nx : nx + 3] = model.a, model.e
         self.measured = np.array(measured)
         c = np.eye(n)[self.measured]  # the measured rows of (x, d, b)
-        if biased:
-            c[self.velocity_rows, nx + 3 :] = np.eye(3)  # measured velocity = v + b
-        else:
-            self.velocity_rows = []
+        c[self.velocity_rows, nx + 3 :] = np.eye(n - nx - 3)  # measured velocity = v + b
         self.yaw_row = rows.get(5)
         self.position_rows = [rows[i] for i in range(3) if i in rows]
-        # horizontal pairs to turn into the heading frame: measured, and of the whole (x̂, d̂)
+        # horizontal pairs to turn into the heading frame: measured, and of the whole (x̂, d̂, b̂)
         self._measured_pairs = [
             rows[i] for i in STATE_XY_PAIRS if i in rows and rows.get(i + 1) == rows[i] + 1
         ]
