@@ -14,7 +14,7 @@ from mavquad.control.config import PLANNED_MOVE, ControllerConfig
 from mavquad.control.horizon import HorizonGrid, lqr_consistent_stage_cost
 from mavquad.control.lqr import LQRController
 from mavquad.control.mpc import BACKENDS, MPCController
-from mavquad.control.qp import ITERATION_LIMIT, ROTOR_TOLERANCE_N, SOLVED, Answer
+from mavquad.control.qp import ITERATION_LIMIT, ROTOR_TOLERANCE_N, SOLVED, TILT_NORMALS, Answer
 from mavquad.control.qp_exact import ExactQP
 from mavquad.core.linear import discrete_model
 from mavquad.core.vehicle import GRAVITY_MPS2, load_vehicle
@@ -47,20 +47,28 @@ def _state(dy_m, vy_mps=0.0, roll_rad=0.0):
     return x
 
 
+def _sinking_state(vz_mps):
+    """At the hover, sinking at vz_mps (NED): only the rotors' upper limit binds in braking."""
+    x = _state(0.0)
+    x[8] = vz_mps
+    return x
+
+
 def _share_of_full_scale(a, b, mixer):
     scale = np.concatenate([[4 * mixer.thrust_max_n], mixer.torque_scale_nm])
     return float(np.max(np.abs(a - b) / scale))
 
 
 # Distances from the exact solution measured (share of full scale): DAQP 1e-8 (the exact
-# solution's own accuracy), PIQP 1e-6, OSQP 1.4e-3 on the uniform grid but 0.16 on the graded
-# one (ADMM at eps 1e-4 on the coarse stages' larger, non-diagonal weights): the bounds are
-# about 3x those; OSQP's graded case is the reason it is not the default
+# solution's own accuracy), PIQP 1e-6 (8.6e-6 on the graded grid with a rotor at its limit),
+# OSQP 1.4e-3 on the uniform grid but 0.16 on the graded one (ADMM at eps 1e-4 on the coarse
+# stages' larger, non-diagonal weights): the bounds are about 3x those; OSQP's graded case is
+# the reason it is not the default
 AGREEMENT = {
     ("daqp", "uniform"): 5e-8,
     ("daqp", "graded"): 5e-8,
     ("piqp", "uniform"): 5e-6,
-    ("piqp", "graded"): 5e-6,
+    ("piqp", "graded"): 2.5e-5,
     ("osqp", "uniform"): 5e-3,
     ("osqp", "graded"): 0.5,
 }
@@ -79,6 +87,53 @@ def test_backends_agree_with_the_exact_solution(solver, grid, dy_m, constrained)
     assert bool(mpc.last_active_constraints()) == constrained
     distance = _share_of_full_scale(out.info["planned_wrench"], exact_u, mpc.mixer)
     assert distance <= AGREEMENT[solver, grid]
+
+
+@pytest.mark.parametrize("solver", ("daqp", "piqp"))
+@pytest.mark.parametrize(
+    "x, binds",
+    [
+        (_state(0.3, vy_mps=0.3), ()),
+        (_state(2.0), ("rotors", "tilt")),
+        (_sinking_state(3.0), ("rotors",)),
+    ],
+    ids=("free", "tilt", "rotors"),
+)
+def test_the_condensed_backends_call_their_solver_only_where_a_limit_binds(solver, x, binds):
+    """The unconstrained plan is flown without a solve (0 iterations) where it keeps every
+    limit; where the exact plan touches one, the solver runs and agrees with the exact one."""
+    window = _hover_window("graded")
+    mpc = _mpc(solver, "graded")
+    out = mpc.command(x, *window)
+    exact_u, _ = ExactQP(mpc).solve(x, window)
+    assert out.info["status"] == SOLVED
+    assert set(binds) <= set(mpc.last_active_constraints())
+    assert (out.info["iterations"] == 0) == (not binds)
+    distance = _share_of_full_scale(out.info["planned_wrench"], exact_u, mpc.mixer)
+    assert distance <= AGREEMENT[solver, "graded"]
+
+
+@pytest.mark.parametrize(
+    "limit", ["rotor_lower_n", "rotor_upper_n", "tilt_lower_rad", "tilt_upper_rad", "floor_upper_m"]
+)
+def test_the_unconstrained_plan_is_refused_by_any_limit_it_breaks(limit):
+    """One limit moved a micro-unit inside the unconstrained plan's extreme value on its side
+    (a thrust, a tilt row, the height) makes the plan refused; a micro-unit outside, kept."""
+    mpc = _mpc("daqp", "graded")
+    data, _, _ = mpc.tick_data(_state(0.3, vy_mps=0.3), *_hover_window("graded"))
+    free = mpc.backend.qp.free_answer(data)
+    planned = {
+        "rotor": free.corrections @ mpc.mixer.inverse.T,
+        "tilt": free.errors[:, 3:5] @ TILT_NORMALS.T,
+        "floor": free.errors[:, 2],
+    }[limit.split("_")[0]]
+    upper = "upper" in limit
+    extreme = np.unravel_index(np.argmax(planned) if upper else np.argmin(planned), planned.shape)
+    for inside, refused in ((1e-6, True), (-1e-6, False)):
+        moved = getattr(data, limit).copy()
+        moved[extreme] = planned[extreme] - inside if upper else planned[extreme] + inside
+        answer = mpc.backend.qp.free_answer(replace(data, **{limit: moved}))
+        assert (answer is None) == refused
 
 
 @pytest.mark.parametrize("grid", GRIDS)

@@ -11,9 +11,13 @@ fixed and only the linear cost (through e_0) and the bounds change per tick:
          T Γ M v - s ≤ tilt_up - T Φ e_0,   T Γ M v + s ≥ tilt_lo - T Φ e_0   (per stage)
          Z Γ M v - s_f ≤ floor - Z Φ e_0
 
-DAQP keeps its workspace (`daqp.Model`, the Cholesky factor of H computed once) and its
-working set from the last tick, so a tick whose active constraints did not change takes one
-iteration or none.
+Most ticks touch no constraint, and there the answer is known in closed form: the slacks at 0
+and v minimizing the rest, linear in e_0. Both backends check that plan first
+(`CondensedQP.free_answer`, a few matrix-vector products) and call their solver only when it
+breaks a limit: DAQP's update alone (its LDP transform of the new cost and bounds) costs more
+than the check. DAQP keeps its workspace (`daqp.Model`, the Cholesky factor of H computed
+once) and its working set from the last solve, so a tick whose active constraints did not
+change takes one iteration or none.
 """
 
 from __future__ import annotations
@@ -51,7 +55,6 @@ class CondensedQP:
         self.problem = problem
         n, nx = problem.grid.stages, problem.nx
         phi, gamma = condensed_prediction(problem.models)
-        self.phi, self.gamma = phi, gamma
         mixer = block_diag(*[problem.mixer.matrix] * n)  # δU = M̄ v
         # node k + 1's error is stage k + 1's cost (node N's: the terminal one); node 0's is a
         # constant
@@ -59,6 +62,7 @@ class CondensedQP:
         r_bar = block_diag(*problem.stage_r)
         g_all = gamma.reshape(n * nx, n * NU) @ mixer  # errors (nodes 1..N) per v
         phi_all = phi.reshape(n * nx, nx)
+        self._mixer, self._errors_of_v, self._errors_of_error0 = mixer, g_all, phi_all
         h_v = g_all.T @ q_bar @ g_all + mixer.T @ r_bar @ mixer
         self.nv = n * NU
         self.variables = self.nv + 2 * n
@@ -90,6 +94,15 @@ class CondensedQP:
             ]
         )
         self.tilt_rows = n * sides
+        # the plan with no constraint active: the slacks at 0, v = -H_vv⁻¹ F_v e_0 (no constant
+        # term: the linear constant is the slacks' alone)
+        free_v = -np.linalg.solve(hessian[: self.nv, : self.nv], self.linear_of_error0[: self.nv])
+        self._free_limits = np.vstack(  # per e_0: v, then the tilt rows, then the floor rows
+            [free_v, tilt_v @ free_v + self.tilt_of_error0, floor_v @ free_v + self.floor_of_error0]
+        )
+        self._free_corrections = mixer @ free_v  # δU per e_0
+        self._free_errors = phi_all + g_all @ free_v  # errors at nodes 1..N per e_0
+        self._no_floor_lower = np.full(n, -np.inf)
         # the bounds that no tick changes (slacks ≥ 0, the open side of each row), filled once
         t = self.tilt_rows
         self._open_lower = np.concatenate(
@@ -124,10 +137,27 @@ class CondensedQP:
     def answer(self, status: str, iterations: int, y: np.ndarray, error0: np.ndarray) -> Answer:
         """The plan (δu, errors at nodes 1..N) of a solution y."""
         n, nx = self.problem.grid.stages, self.problem.nx
-        v = y[: self.nv].reshape(n, NU)
-        corrections = v @ self.problem.mixer.matrix.T
-        errors = self.phi @ error0 + self.gamma @ corrections.ravel()
+        v = y[: self.nv]
+        corrections = (self._mixer @ v).reshape(n, NU)
+        errors = self._errors_of_error0 @ error0 + self._errors_of_v @ v
         return Answer(status, iterations, corrections, errors.reshape(n, nx))
+
+    def free_answer(self, data: TickData) -> Answer | None:
+        """The plan with no constraint active, when it keeps every limit of this tick (then it
+        is the QP's solution: no multiplier is needed); None when it breaks one."""
+        error0 = data.error0
+        limited = self._free_limits @ error0
+        lower = np.concatenate(
+            (data.rotor_lower_n.ravel(), data.tilt_lower_rad.ravel(), self._no_floor_lower)
+        )
+        upper = np.concatenate(
+            (data.rotor_upper_n.ravel(), data.tilt_upper_rad.ravel(), data.floor_upper_m)
+        )
+        if not ((limited >= lower) & (limited <= upper)).all():
+            return None
+        n, nx = self.problem.grid.stages, self.problem.nx
+        corrections = (self._free_corrections @ error0).reshape(n, NU)
+        return Answer(SOLVED, 0, corrections, (self._free_errors @ error0).reshape(n, nx))
 
 
 class DenseDAQP:
@@ -161,6 +191,8 @@ class DenseDAQP:
         self._model.settings = {"iter_limit": max_iter}
 
     def solve(self, data: TickData, started_s: float) -> Answer:
+        if (free := self.qp.free_answer(data)) is not None:
+            return free
         lower, upper = self.qp.bounds(data)
         self._model.update(f=self.qp.linear_cost(data.error0), bupper=upper, blower=lower)
         y, _, exitflag, info = self._model.solve()
@@ -211,6 +243,8 @@ class DensePIQP:
         self._solver.settings.max_iter = max_iter
 
     def solve(self, data: TickData, started_s: float) -> Answer:
+        if (free := self.qp.free_answer(data)) is not None:
+            return free
         lower, upper = self.qp.bounds(data)
         nb = self._nb
         self._solver.update(
