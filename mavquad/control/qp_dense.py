@@ -62,7 +62,8 @@ class CondensedQP:
         r_bar = block_diag(*problem.stage_r)
         g_all = gamma.reshape(n * nx, n * NU) @ mixer  # errors (nodes 1..N) per v
         phi_all = phi.reshape(n * nx, nx)
-        self._mixer, self._errors_of_v, self._errors_of_error0 = mixer, g_all, phi_all
+        self._corrections_of_v, self._errors_of_v = mixer, g_all
+        self._errors_of_error0 = phi_all
         h_v = g_all.T @ q_bar @ g_all + mixer.T @ r_bar @ mixer
         self.nv = n * NU
         self.variables = self.nv + 2 * n
@@ -138,7 +139,7 @@ class CondensedQP:
         """The plan (δu, errors at nodes 1..N) of a solution y."""
         n, nx = self.problem.grid.stages, self.problem.nx
         v = y[: self.nv]
-        corrections = (self._mixer @ v).reshape(n, NU)
+        corrections = (self._corrections_of_v @ v).reshape(n, NU)
         errors = self._errors_of_error0 @ error0 + self._errors_of_v @ v
         return Answer(status, iterations, corrections, errors.reshape(n, nx))
 
@@ -161,7 +162,7 @@ class CondensedQP:
 
 
 class DenseDAQP:
-    """The condensed QP on one DAQP workspace, hot-started from the last tick's working set."""
+    """The condensed QP on one DAQP workspace, hot-started from the last solve's working set."""
 
     name = "daqp"
 
