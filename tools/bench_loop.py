@@ -16,7 +16,10 @@ N = 20 flying the figure-eight; numbers from the controller's summary.json and f
 - the host itself: how long a busy loop with nothing to wait for is kept off the CPU (the
   stalls every deadline above also suffers), and the load average before the runs;
 - a full garbage collection with the controller's modules, MPC and estimator loaded, before
-  and after `gc.freeze()` (what both daemons do once set up): how long it would stall a tick.
+  and after `gc.freeze()` (what both daemons do once set up): how long it would stall a tick;
+- the same tick in process: back to back, after sleeping as a 100 Hz loop does, and after
+  twice the largest cache's worth of memory was streamed through the caches before each
+  (what other programs on a shared host do while a loop sleeps): what waking costs, and why.
 """
 
 from __future__ import annotations
@@ -185,11 +188,34 @@ class _AsleepBeforeEachTick:
         return state
 
 
+class _CachesFlushedBeforeEachTick:
+    """Perfect sensors that stream flush_bytes of memory through the caches to measure: the
+    tick after each finds its code and data in none of them, and the stream is not timed
+    (`sim.runner.fly` times the tick alone)."""
+
+    def __init__(self, flush_bytes: int):
+        self.memory = np.zeros(flush_bytes // 8)
+
+    def measure(self, state):
+        self.memory += 1.0
+        return state
+
+
+def largest_cache_bytes(default: int = 32 << 20) -> int:
+    """The largest CPU cache Linux lists for CPU 0 (its last level), default if none is."""
+    sizes = []
+    for path in Path("/sys/devices/system/cpu/cpu0/cache").glob("index*/size"):
+        text = path.read_text().strip()
+        scale = {"K": 1 << 10, "M": 1 << 20}.get(text[-1:], 1)
+        sizes.append(int(text.rstrip("KM")) * scale)
+    return max(sizes, default=default)
+
+
 def idle_tick_cost(idle_s: float = 0.009, seconds: float = 6.0) -> dict:
     """The same tick in process (no MAVLink, no other process), CPU time p50 / p99 in ms:
-    back to back, and after idle_s of sleep before each, as a 100 Hz loop idles between
-    ticks: what waking to a tick costs on this host (caches and CPU state), apart from the
-    tick's own work."""
+    back to back, after idle_s of sleep before each, as a 100 Hz loop idles between ticks,
+    and after twice the largest cache was streamed through before each: what waking to a
+    tick costs on this host, apart from the tick's own work, and whether it is the caches."""
     vehicle, config = load_vehicle("default"), ControllerConfig()
     helix = Helix([0.0, 0.0, -1.0])
     start = np.zeros(12)
@@ -200,10 +226,13 @@ def idle_tick_cost(idle_s: float = 0.009, seconds: float = 6.0) -> dict:
         cpu_ms = sim_fly(vehicle, plant, config, helix, seconds, sensors).tick_cpu_ms
         return percentile_stats(cpu_ms[len(cpu_ms) // 6 :], PERCENTILES)  # past the start
 
+    flush_bytes = 2 * largest_cache_bytes()
     return {
         "idle_s": idle_s,
         "back_to_back_ms": cost_ms(None),
         "after_idle_ms": cost_ms(_AsleepBeforeEachTick(idle_s)),
+        "flush_bytes": flush_bytes,
+        "after_flush_ms": cost_ms(_CachesFlushedBeforeEachTick(flush_bytes)),
     }
 
 
@@ -319,18 +348,25 @@ def markdown(result: dict) -> str:
 
 
 def _idle_rows(idle: dict | None) -> list[tuple[str, str, str]]:
-    """The in-process tick back to back and after idling (absent from older runs)."""
+    """The in-process tick back to back, after idling and after the caches were flushed
+    (the first absent from older runs, the last from runs before it was measured)."""
     if idle is None:
         return []
-    return [
-        (
-            "the same tick in process, CPU p50 / p99: back to back / after "
-            f"{idle['idle_s'] * 1e3:.0f} ms asleep before each (as at 100 Hz)",
-            f"{idle['back_to_back_ms']['p50']:.2f} / {idle['back_to_back_ms']['p99']:.2f} ms; "
-            f"{idle['after_idle_ms']['p50']:.2f} / {idle['after_idle_ms']['p99']:.2f} ms",
-            "",
+
+    def pair(key: str) -> str:
+        return f"{idle[key]['p50']:.2f} / {idle[key]['p99']:.2f} ms"
+
+    measure = (
+        "the same tick in process, CPU p50 / p99: back to back / after "
+        f"{idle['idle_s'] * 1e3:.0f} ms asleep before each (as at 100 Hz)"
+    )
+    values = [pair("back_to_back_ms"), pair("after_idle_ms")]
+    if "after_flush_ms" in idle:
+        measure += (
+            f" / after {idle['flush_bytes'] >> 20} MiB streamed through the caches before each"
         )
-    ]
+        values.append(pair("after_flush_ms"))
+    return [(measure, "; ".join(values), "")]
 
 
 def _fits(check: dict) -> bool:
