@@ -13,10 +13,12 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from pymavlink import mavutil
 
 from mavquad import loopback
+from mavquad.analysis.flightlog import read_csv
 from mavquad.loopback import free_udp_port, sitl_command, sitl_links, spawn, stop
 from mavquad.offboard.rate_check import TICK_SHARE_MAX
 
@@ -122,6 +124,34 @@ def test_helix_over_mavlink(tmp_path, profile, lockstep):
     assert summary["pattern"]["rmse_m"] <= HELIX_RMSE_M[profile, lockstep]
     if lockstep:
         assert summary["real_time_factor"] > 1.0  # lockstep runs faster than real time
+
+
+@pytest.mark.parametrize("speed_factor", [0.98, 1.02])
+def test_a_vehicle_streaming_slower_or_faster_than_asked_is_followed(tmp_path, speed_factor):
+    """mavquad-sitl at 0.98 (1.02) x real time streams every 10.2 (9.8) ms of wall time for
+    100 Hz: the loop locks to the vehicle's rate, so that its ticks answer fresh samples.
+    PX4 1.15 streams at 48.6-49.3 Hz when asked for 50: locked to the phase alone, the loop
+    lagged it by 6 ms, past its window, and ran a third of its ticks on the sample before."""
+    port, sitl_log = free_udp_port(), tmp_path / "sitl.log"
+    sitl = start_sitl(
+        port, "generic", False, None, "--speed-factor", str(speed_factor), log_path=sitl_log
+    )
+    try:
+        done = run_fly(port, tmp_path, "hover", False, "--duration", "6")
+    finally:
+        sitl_rc = stop(sitl)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert sitl_rc == 0, sitl_log.read_text()[-2000:]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["tick_period_ms"] == pytest.approx(10.0 / speed_factor, rel=0.003)
+    log = read_csv(tmp_path / "flight.csv")
+    latency_ms = log["latency_ms"]
+    stale = np.mean(latency_ms > 5.0)  # a sample half a period old or more when answered
+    unanswered = np.mean(np.isnan(latency_ms))  # no new sample for the tick
+    # measured 0 and 0.1 % (phase alone at 0.98: 4.2 and 3.1 %); a hiccup of the host allowed
+    assert stale < 0.01 and unanswered < 0.01, (stale, unanswered)
+    # measured 0.11-0.12 ms (phase alone: 2.5 ms late at 0.98, 3.8 ms early at 1.02)
+    assert abs(np.median(log["tick_late_ms"])) < 0.5
 
 
 def test_tlog_holds_both_directions(tmp_path):

@@ -3,12 +3,14 @@ MAVLink samples and sends its command.
 
 The tick is the in-process runner's (`mavquad.sim.runner.fly`); what differs is where samples and
 time come from.
-Real time: tick k is due at t0 + k / rate on time.monotonic(), so the loop never drifts; t0
-follows the telemetry's phase (a first-order phase lock, by a fraction of a millisecond a tick)
-so that samples arrive when ticks are due. A tick runs the moment its sample arrives (so a
-setpoint answers a sample one solve old, not up to a period), or a little after it was due if
-none came; before it runs, the event loop reads what else already waits on the link
-(`Telemetry.drain`, for up to a period of CPU time), so that it answers the newest sample:
+Real time: tick k is due at t0 + k / rate on time.monotonic(); t0 follows the telemetry's phase
+and rate (a second-order lock, by a fraction of a millisecond a tick) so that samples arrive
+when ticks are due, also from a vehicle that streams a little slower or faster than asked
+(PX4: 49 Hz for 50): the loop then ticks at the vehicle's rate, its plan and model in ticks.
+A tick runs the moment its sample arrives (so a setpoint answers a sample one solve old, not up
+to a period), or a little after it was due if none came; before it runs, the event loop reads
+what else already waits on the link (`Telemetry.drain`, for up to a period of CPU time), so
+that it answers the newest sample:
 asyncio reads one datagram per iteration and wakes the tick at the first sample complete, so
 after the event loop was held up the tick would answer a backlog's oldest, one per tick, and at
 250 Hz, where a tick on a sample 40 ticks old costs more than a period to predict, never catch
@@ -93,6 +95,12 @@ OPEN_EARLY = 0.5  # real time: a tick takes samples from this share of a period 
 WAIT_LATE = 0.3  # and waits for one until this share after; then it runs on the last
 MAX_JUMPS, JUMP_WINDOW_S = 5, 10.0  # estimator steps followed before the guard trips
 PHASE_GAIN = 0.05  # share of the phase error corrected per tick (a ~20-tick time constant)
+# and of it added to the loop's period per tick: a lock of the phase alone lags a vehicle whose
+# samples come at another rate than ours by that rate's difference over PHASE_GAIN (PX4 1.15
+# streams at 48.6-49.3 Hz when asked for 50: 6 ms and more, past the tick's window, so that a
+# third of its ticks ran on the sample before); damping ratio 0.7
+RATE_GAIN = PHASE_GAIN**2 / 2
+MAX_RATE_OFFSET = 0.05  # of a period: the most the loop's period follows the vehicle's
 
 
 def warn(text: str) -> None:
@@ -142,6 +150,8 @@ class ControlLoop:
         self.sent = 0  # setpoints sent, before and after `start`
         self.delay_s = 0.0  # round-trip delay to compensate (real time), set by the supervisor
         self._t0 = time.monotonic()  # real time: when tick 0 was due (phase-locked)
+        self._drift_s = 0.0  # real time: the vehicle's sample period less ours (locked to it)
+        self._locked_seq = 0  # the last sample the lock was corrected by
         self._boot0_ms = telemetry.sample.time_boot_ms  # lockstep: the vehicle's time at tick 0
         self.tick = build_tick(
             vehicle,
@@ -351,9 +361,27 @@ class ControlLoop:
             if self.flying and time.monotonic() > due + period:
                 self.stats.missed_deadlines += 1
             k += 1
-            if not telemetry.stale(now):  # follow the telemetry's phase (modulo one period)
-                error_s = (telemetry.sample.arrival_s - due + period / 2) % period - period / 2
-                self._t0 += PHASE_GAIN * error_s
+            self._follow_samples(due, now)
+
+    @property
+    def tick_period_s(self) -> float:
+        """Real time: the period the loop ticks at, the vehicle's sample period as locked."""
+        return self.period_s + self._drift_s
+
+    def _follow_samples(self, due: float, now: float) -> None:
+        """Move the loop's phase, and its period, toward the samples' (a second-order lock):
+        each new sample corrects by its arrival's distance from the tick's due time (modulo
+        one period); the period learned stays while telemetry is stale."""
+        self._t0 += self._drift_s
+        sample = self.telemetry.sample
+        if self.telemetry.stale(now) or sample.seq == self._locked_seq:
+            return
+        self._locked_seq = sample.seq
+        period = self.period_s
+        error_s = (sample.arrival_s - due + period / 2) % period - period / 2
+        limit = MAX_RATE_OFFSET * period
+        self._drift_s = min(limit, max(-limit, self._drift_s + RATE_GAIN * error_s))
+        self._t0 += PHASE_GAIN * error_s
 
     async def _run_lockstep(self) -> None:
         period_ms = self.period_s * 1e3

@@ -53,6 +53,8 @@ def summarize(flight, log_dir: Path) -> str:
         "autopilot": flight.autopilot.name,
         "lockstep": options.lockstep,
         "rate_hz": loop.config.rate_hz,
+        # real time: the period the loop ticked at by the end, locked to the vehicle's samples
+        "tick_period_ms": None if options.lockstep else loop.tick_period_s * 1e3,
         "controller_settings": _settings(loop.config),
         # the tick timed before take-off (`mavquad.offboard.rate_check`; None in lockstep)
         "tick_check": _tick_check(flight.tick_cost),
