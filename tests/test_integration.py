@@ -126,16 +126,16 @@ def test_helix_over_mavlink(tmp_path, profile, lockstep):
         assert summary["real_time_factor"] > 1.0  # lockstep runs faster than real time
 
 
-@pytest.mark.parametrize("speed_factor", [0.98, 1.02])
+@pytest.mark.parametrize("speed_factor", [0.97, 1.03])
 def test_a_vehicle_streaming_slower_or_faster_than_asked_is_followed(tmp_path, speed_factor):
-    """mavquad-sitl at 0.98 (1.02) x real time streams every 10.2 (9.8) ms of wall time for
-    100 Hz: the loop locks to the vehicle's rate, so that its ticks answer fresh samples.
-    PX4 1.15 streams at 48.6-49.3 Hz when asked for 50: locked to the phase alone, the loop
-    lagged it by 6 ms, past its window, and ran a third of its ticks on the sample before."""
+    """mavquad-sitl at 0.97 (1.03) x real time streams every 10.3 (9.7) ms of wall time for
+    100 Hz: the loop locks to the vehicle's rate, so that its ticks answer fresh samples when
+    they arrive.  PX4 1.15 streams at 48.6-49.3 Hz when asked for 50: locked to the phase
+    alone, the loop lagged it by 6 ms, past its window, and ran a third of its ticks on the
+    sample before."""
     port, sitl_log = free_udp_port(), tmp_path / "sitl.log"
-    sitl = start_sitl(
-        port, "generic", False, None, "--speed-factor", str(speed_factor), log_path=sitl_log
-    )
+    speed = ("--speed-factor", str(speed_factor))
+    sitl = start_sitl(port, "generic", False, None, *speed, log_path=sitl_log)
     try:
         done = run_fly(port, tmp_path, "hover", False, "--duration", "6")
     finally:
@@ -148,9 +148,10 @@ def test_a_vehicle_streaming_slower_or_faster_than_asked_is_followed(tmp_path, s
     latency_ms = log["latency_ms"]
     stale = np.mean(latency_ms > 5.0)  # a sample half a period old or more when answered
     unanswered = np.mean(np.isnan(latency_ms))  # no new sample for the tick
-    # measured 0 and 0.1 % (phase alone at 0.98: 4.2 and 3.1 %); a hiccup of the host allowed
-    assert stale < 0.01 and unanswered < 0.01, (stale, unanswered)
-    # measured 0.11-0.12 ms (phase alone: 2.5 ms late at 0.98, 3.8 ms early at 1.02)
+    # measured 0-0.1 % on a quiet host, 1.4 % beside the other tests on two workers; the phase
+    # lock alone 4.1 % (1.03) and 7.1 % (0.97)
+    assert stale + unanswered < 0.03, (stale, unanswered)
+    # measured 0.12-0.15 ms (the phase lock alone: 1.4 ms late at 0.97, 2.1 ms early at 1.03)
     assert abs(np.median(log["tick_late_ms"])) < 0.5
 
 
