@@ -32,8 +32,8 @@ experiments: $(BIN)/.installed-run
 # below, it missed its rates (the flood's 10 000/s, then 70 % of TIMESYNC answered: 12, 18 and
 # 20 of 30; quiet, 26 of 30) in five fresh-clone runs; first and quiet, CI once saw 20 of 30.
 # The rest of the tests run two at a time (pytest-xdist: 7.4 min instead of 14.9 here at
-# 259b211; today's 653 take 7.8 min at 03cf748). Each module runs on one worker (loadfile), so its
-# module fixtures (test_heading's flights) are built once.
+# 259b211; today's 656 took 8.9 min in a fresh-clone CI run at a8ea041). Each module runs on
+# one worker (loadfile), so its module fixtures (test_heading's flights) are built once.
 # The autopilot SITL tests (pytest -m autopilot) run after the rest, on a quiet machine: they fly
 # in real time against SITLs that run in real time, and flown beside the rest on two cores they
 # were starved until the guard tripped. They run in two lanes at once, ArduPilot's in one and
