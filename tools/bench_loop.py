@@ -348,8 +348,8 @@ def markdown(result: dict) -> str:
 
 
 def _idle_rows(idle: dict | None) -> list[tuple[str, str, str]]:
-    """The in-process tick back to back, after idling and after the caches were flushed
-    (the first absent from older runs, the last from runs before it was measured)."""
+    """The in-process tick back to back, after idling and after the caches were flushed (no
+    row for runs older than the in-process timing; no flush figure for runs older than it)."""
     if idle is None:
         return []
 
