@@ -37,7 +37,10 @@ GENERIC_EXTERNAL, GENERIC_HOLD = 1, 2
 PX4_OFFBOARD, PX4_LOITER = 6 << 16, 4 << 16 | 3 << 24
 FAILSAFE_TIMEOUT_S = 1.0  # the default --failsafe-timeout-s
 CONTROL_PERIOD_S = 0.01  # the default 1 / --rate-hz
-SCHEDULING_MARGIN_S = 0.15  # a loaded 2-core machine may run a process this late
+# how late a loaded 2-core machine may run a process: the reaction measures 1.010-1.013 s alone
+# and beside a busy process, but 1.239 s once in the two-worker suite (a 0.23 s stall of this
+# shared host); one that fires early, 0.3 s late or never still fails
+SCHEDULING_MARGIN_S = 0.3
 FLOOD = ROOT / "tools" / "flood.py"
 
 
