@@ -263,13 +263,29 @@ def _restamp(source, target, setpoint_ms, vehicle_ms) -> None:
     reader.close()
 
 
-def test_setpoints_on_our_clock_and_a_vehicle_booted_long_before_identify_the_same(tmp_path):
+@pytest.fixture(scope="module")
+def px4_step(tmp_path_factory):
+    """The default vehicle's step through mavquad-sitl's px4 profile (rates), lockstep (~10 s),
+    and what is identified from it."""
+    log_dir, _ = _fly(
+        tmp_path_factory.mktemp("px4-step"),
+        "px4-step",
+        "default",
+        "step",
+        profile="px4",
+        plant="default",
+    )
+    return log_dir, identify_module.identify(log_dir, load_vehicle("default"))
+
+
+def test_setpoints_on_our_clock_and_a_vehicle_booted_long_before_identify_the_same(
+    tmp_path, px4_step
+):
     """ArduPilot's case: its ATTITUDE carry its boot time (79 s in), mavquad's
     SET_ATTITUDE_TARGET mavquad's own clock (from 0 at the first): identified by the tlog's
-    wall stamps, the rate loop's fit is the one of the same flight on one clock.  The flight:
-    the default vehicle's step through mavquad-sitl's px4 profile (rates), lockstep (~10 s;
-    measured in nine flights: dead time 10 ms, lag 1-10 ms, fit 0.96-0.97)."""
-    log_dir, _ = _fly(tmp_path, "px4-step", "default", "step", profile="px4", plant="default")
+    wall stamps, the rate loop's fit is the one of the same flight on one clock (measured in
+    nine flights: dead time 10 ms, lag 1-10 ms, fit 0.96-0.97)."""
+    log_dir, same = px4_step
     first = {}
 
     def ours(ms):
@@ -281,8 +297,7 @@ def test_setpoints_on_our_clock_and_a_vehicle_booted_long_before_identify_the_sa
     for name in ("flight.csv", "summary.json"):
         shutil.copy(log_dir / name, restamped / name)
     _restamp(log_dir / "flight.tlog", restamped / "flight.tlog", ours, lambda ms: ms + 79_000)
-    base = load_vehicle("default")
-    same, other = identify_module.identify(log_dir, base), identify_module.identify(restamped, base)
+    other = identify_module.identify(restamped, load_vehicle("default"))
     assert other.output == "rates" and set(other.axes) == set(same.axes) >= {"roll", "pitch"}
     for axis, fitted in same.axes.items():
         # dead time and lag trade against each other on the tick grid (a lag at its 1 ms
@@ -292,6 +307,47 @@ def test_setpoints_on_our_clock_and_a_vehicle_booted_long_before_identify_the_sa
         delay_s = found.dead_time_s + found.lag_s
         assert delay_s == pytest.approx(fitted.dead_time_s + fitted.lag_s, abs=2e-3)
         assert found.fit == pytest.approx(fitted.fit, abs=0.01) and found.fit > 0.8
+    assert other.hover_share == same.hover_share
+
+
+def _with_another_vehicle(source, target, system=7, earlier_ms=5_000) -> None:
+    """Copy a tlog with another vehicle's messages after each of the vehicle's: its own clock
+    (earlier_ms behind), rates and positions of its own, and a setpoint sent to it."""
+    reader = mavutil.mavlink_connection(str(source))
+    other = mavlink2.MAVLink(None, system, 1)
+    with open(target, "wb") as out:
+        while (msg := reader.recv_msg()) is not None:
+            stamp = struct.pack(">Q", round(msg._timestamp * 1e6))
+            out.write(stamp + bytes(msg.get_msgbuf()))
+            kind = msg.get_type()
+            if kind not in ("ATTITUDE", "LOCAL_POSITION_NED", "SET_ATTITUDE_TARGET"):
+                continue
+            if kind == "SET_ATTITUDE_TARGET":
+                msg.target_system = system
+                msg.body_roll_rate = -msg.body_roll_rate
+            else:
+                msg.time_boot_ms = max(0, msg.time_boot_ms - earlier_ms)
+                if kind == "ATTITUDE":
+                    msg.rollspeed, msg.pitchspeed = msg.pitchspeed, -msg.rollspeed
+                else:
+                    msg.z -= 3.0
+            out.write(stamp + bytes(msg.pack(other)))
+    reader.close()
+
+
+def test_a_tlog_with_another_vehicles_messages_identifies_the_vehicle_flown(tmp_path, px4_step):
+    """A link may carry another vehicle's messages (PX4 and MAVLink routers relay them; so did
+    two SITLs on neighbouring ports here): only the vehicle the setpoints went to is read."""
+    log_dir, same = px4_step
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    for name in ("flight.csv", "summary.json"):
+        shutil.copy(log_dir / name, mixed / name)
+    _with_another_vehicle(log_dir / "flight.tlog", mixed / "flight.tlog")
+    other = identify_module.identify(mixed, load_vehicle("default"))
+    assert other.output == "rates" and set(other.axes) == set(same.axes) >= {"roll", "pitch"}
+    for axis, fitted in same.axes.items():
+        assert other.axes[axis] == fitted
     assert other.hover_share == same.hover_share
 
 

@@ -16,10 +16,15 @@ MAVQUAD = str(Path(sys.executable).parent / "mavquad")
 OFFSET_M = 0.01  # north of the position setpoint, all along
 
 
-def write_tlog(path: Path, samples: int = 50, back_at: int | None = None) -> Path:
+def write_tlog(
+    path: Path, samples: int = 50, back_at: int | None = None, other: bool = False
+) -> Path:
     """An autopilot's tlog, real MAVLink 2 frames with tlog timestamps: 50 Hz positions 10 mm
-    north of a POSITION_TARGET_LOCAL_NED (position and yaw) from the 6th sample on; roll 0.1 rad."""
+    north of a POSITION_TARGET_LOCAL_NED (position and yaw) from the 6th sample on; roll 0.1 rad.
+    other: another vehicle's (system 7, booted 1 s later) ATTITUDE and LOCAL_POSITION_NED,
+    5 m away, after each sample."""
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    neighbour = mavlink2.MAVLink(None, srcSystem=7, srcComponent=1)
     frames = []
     for i in range(samples):
         boot_ms = 1000 + 20 * i if back_at is None or i < back_at else 20 * i
@@ -31,9 +36,15 @@ def write_tlog(path: Path, samples: int = 50, back_at: int | None = None) -> Pat
                 )
             )
         frames.append(mav.local_position_ned_encode(boot_ms, 1.0 + OFFSET_M, 2.0, -3.0, 0, 0, 0))
+        if other:
+            frames.append((neighbour.attitude_encode(20 * i, 0.5, 0, 0, 0, 0, 0), neighbour))
+            frames.append(
+                (neighbour.local_position_ned_encode(20 * i, 6.0, 2, -3, 0, 0, 0), neighbour)
+            )
     with path.open("wb") as f:
         for i, frame in enumerate(frames):
-            f.write(struct.pack(">Q", 1_700_000_000_000_000 + 1000 * i) + frame.pack(mav))
+            frame, packer = frame if isinstance(frame, tuple) else (frame, mav)
+            f.write(struct.pack(">Q", 1_700_000_000_000_000 + 1000 * i) + frame.pack(packer))
     return path
 
 
@@ -44,6 +55,14 @@ def test_tlog_rebuilt_from_positions_attitude_and_setpoints(tmp_path):
     assert np.allclose(log["x"] - log["x_ref"], OFFSET_M)
     assert np.allclose(log["roll"], 0.1) and np.allclose(log["yaw_ref"], 0.0)
     assert "roll_ref" not in log  # no attitude setpoints in it
+
+
+def test_another_vehicles_messages_on_the_link_are_not_the_flight(tmp_path):
+    """Its clock goes back against the vehicle's (read together: a restart at the 1st sample)."""
+    log = read_tlog(write_tlog(tmp_path / "two.tlog", other=True))
+    clean = read_tlog(write_tlog(tmp_path / "px4.tlog"))
+    assert log.keys() == clean.keys()
+    assert all(np.array_equal(log[k], clean[k]) for k in log)
 
 
 def test_tlog_ends_where_the_vehicle_restarted(tmp_path):

@@ -47,6 +47,7 @@ from scipy.optimize import least_squares
 from scipy.signal import lfilter
 
 from mavquad.analysis.flightlog import read_csv
+from mavquad.analysis.tlog import of_vehicle, vehicle_system
 from mavquad.core.mixer import Mixer
 from mavquad.core.vehicle import GRAVITY_MPS2, Vehicle, vehicle_from_mapping
 
@@ -146,7 +147,9 @@ def _tlog_series(path: Path) -> tuple[str, dict[str, np.ndarray]]:
 
 def _tlog_rows(path: Path) -> dict[str, list]:
     """The tlog's setpoints (wall-clock stamped) and vehicle messages (wall and boot stamped),
-    up to the first time_boot_ms that goes back (a restarted vehicle)."""
+    up to the first time_boot_ms that goes back (a restarted vehicle); the flown vehicle's
+    only (`vehicle_system`)."""
+    system = vehicle_system(path)
     log = mavutil.mavlink_connection(str(path))
     types = ["SET_ACTUATOR_CONTROL_TARGET", "SET_ATTITUDE_TARGET", "ATTITUDE"]
     types += ["LOCAL_POSITION_NED", "ODOMETRY"]
@@ -154,6 +157,8 @@ def _tlog_rows(path: Path) -> dict[str, list]:
     rows["attitude_setpoints"], rows["odometry_z"] = [], []
     while (msg := log.recv_match(type=types)) is not None:
         kind, wall = msg.get_type(), float(msg._timestamp)
+        if not of_vehicle(msg, system):
+            continue
         if kind == "SET_ACTUATOR_CONTROL_TARGET":
             rows[kind].append((wall, *msg.controls[:3]))
         elif kind == "SET_ATTITUDE_TARGET":

@@ -5,7 +5,8 @@ the latest setpoints: position and yaw from (SET_)POSITION_TARGET_LOCAL_NED, rol
 from (SET_)ATTITUDE_TARGET, where their type_mask does not ignore them.  The columns follow
 `flightlog.LOG_COLUMNS`; roll_ref and pitch_ref are added when there are attitude setpoints.
 With a position setpoint the flight starts at its first one (before it there is nothing to
-track); a time_boot_ms that goes back (a restarted vehicle) ends it.
+track); a time_boot_ms that goes back (a restarted vehicle) ends it.  Only one vehicle's
+messages are read (`vehicle_system`): a link may carry another's too.
 """
 
 from __future__ import annotations
@@ -26,14 +27,39 @@ KINDS = ("LOCAL_POSITION_NED", "ATTITUDE", *POSITION_TARGETS, *ATTITUDE_TARGETS)
 NAN3 = (np.nan, np.nan, np.nan)
 COLUMNS = ("t", "x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz", "p", "q", "r")
 COLUMNS += ("x_ref", "y_ref", "z_ref", "yaw_ref", "roll_ref", "pitch_ref")
+SETPOINTS = ("SET_ATTITUDE_TARGET", "SET_ACTUATOR_CONTROL_TARGET", "SET_POSITION_TARGET_LOCAL_NED")
+
+
+def vehicle_system(path: str | Path) -> int | None:
+    """The system id of the vehicle a tlog is of: the one its first setpoint was sent to, else
+    the first to send LOCAL_POSITION_NED; None if neither is in it.  A link may carry other
+    systems' messages too (another vehicle's, which PX4 and MAVLink routers relay), each on its
+    own clock: read together, one vehicle's time_boot_ms goes back against the other's."""
+    reader = mavutil.mavlink_connection(str(path))
+    first_position = None
+    while (msg := reader.recv_match(type=[*SETPOINTS, "LOCAL_POSITION_NED"])) is not None:
+        if msg.get_type() in SETPOINTS:
+            reader.close()
+            return msg.target_system
+        if first_position is None:
+            first_position = msg.get_srcSystem()
+    reader.close()
+    return first_position
+
+
+def of_vehicle(msg, system: int | None) -> bool:
+    """Whether msg is the vehicle's own or a setpoint sent to it (system None: any)."""
+    target = getattr(msg, "target_system", None)
+    return system is None or (msg.get_srcSystem() if target is None else target) == system
 
 
 def read_tlog(path: str | Path) -> dict[str, np.ndarray]:
     """The flight in a .tlog as log columns; ValueError if it holds no positions and attitudes."""
     try:
-        reader = mavutil.mavlink_connection(str(path))
+        system = vehicle_system(path)
     except OSError as exc:
         raise ValueError(f"{path}: cannot read: {(exc.strerror or str(exc)).lower()}") from None
+    reader = mavutil.mavlink_connection(str(path))
     rows: list[tuple] = []
     attitude = position_ref = None
     yaw_ref = np.nan
@@ -42,6 +68,8 @@ def read_tlog(path: str | Path) -> dict[str, np.ndarray]:
     last_ms = -1
     while (msg := reader.recv_match(type=list(KINDS))) is not None:
         kind = msg.get_type()
+        if not of_vehicle(msg, system):
+            continue
         if kind == "ATTITUDE":
             attitude = msg
         elif kind in POSITION_TARGETS and not msg.type_mask & POSITION_IGNORED:
