@@ -24,10 +24,13 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 from sitl_harness import Client
 
+from mavquad.analysis.identify import identify
+from mavquad.core.vehicle import load_vehicle
 from mavquad.loopback import ROOT
 
 SHARED = ROOT.parent / "shared"
@@ -157,13 +160,15 @@ def stop_all() -> None:
         _started.popitem()[1].stop()
 
 
-def fly(sitl: AutopilotSitl, log_dir: Path, *args: str) -> subprocess.Popen:
-    """`mavquad fly` against sitl with its vehicle file, logging in log_dir."""
+def fly(sitl: AutopilotSitl, log_dir: Path, *args: str, vehicle: str | None = None):
+    """`mavquad fly` against sitl with vehicle file `vehicle` (default: its own), logging in
+    log_dir; the subprocess.Popen."""
     kind = sitl.kind
     command = [
         *(sys.executable, "-m", "mavquad.cli", "fly"),
         *("--connect", f"udpin:127.0.0.1:{kind.port}", "--target-system", str(kind.system_id)),
-        *("--vehicle", str(kind.vehicle), "--log", str(log_dir), *kind.fly_args, *args),
+        *("--vehicle", vehicle or str(kind.vehicle), "--log", str(log_dir), *kind.fly_args),
+        *args,
     ]
     return subprocess.Popen(
         command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
@@ -179,6 +184,31 @@ def finish(proc: subprocess.Popen, timeout_s: float) -> tuple[int, str, str]:
         out, err = proc.communicate()
         raise AssertionError(f"mavquad fly did not finish in {timeout_s} s\n{out}\n{err}") from None
     return proc.returncode, out, err
+
+
+def check_identified(log_dir: Path, kind: Kind, share_rel: float) -> None:
+    """`mavquad identify` on a flight of kind flown with the default file: a file that loads,
+    the hover share of kind's own vehicle file (within share_rel), and the rate loop fitted on
+    roll and pitch (the step excites them), which needs the setpoints (stamped on mavquad's
+    clock) and the vehicle's rates (on its boot time) on one clock."""
+    out = log_dir / "identified.toml"
+    done = subprocess.run(
+        [sys.executable, "-m", "mavquad.cli", "identify", str(log_dir), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr
+    identified, own = load_vehicle(out), load_vehicle(kind.vehicle)
+    share = identified.weight_n / (4 * identified.motor_thrust_max_n)
+    own_share = own.weight_n / (4 * own.motor_thrust_max_n)
+    assert share == pytest.approx(own_share, rel=share_rel), (share, own_share)
+    found = identify(log_dir, load_vehicle("default"))
+    assert found.output == "rates" and {"roll", "pitch"} <= set(found.axes)
+    for axis in ("roll", "pitch"):
+        fitted = found.axes[axis]
+        assert fitted.fit > 0.7 and 0.002 < fitted.lag_s < 0.5, fitted
 
 
 def observe(sitl: AutopilotSitl) -> Client:

@@ -2,11 +2,14 @@
 
 One SITL boot serves the module (tests/autopilots.py boots it when the tests are collected):
 a refusal while GUID_OPTIONS bit 3 is clear, a demo flight (take-off, step, helix, its own
-LAND) that sets the bit with consent, and a flight whose controller is killed in the air.
+LAND) that sets the bit with consent, flown with the default vehicle file (every user's first:
+ArduPilot's "+" needs 26 % less thrust to hover than it says) and identified from, a flight
+whose controller is killed in the air, and a take-over of the vehicle hovering on its own.
 """
 
 from __future__ import annotations
 
+import json
 import math
 
 import autopilots
@@ -57,18 +60,31 @@ def test_clear_guid_options_refused_in_one_line(sitl, tmp_path):
     assert "Arming motors" not in err
 
 
-def test_demo_flight_at_heading_90_lands_itself(sitl, tmp_path):
+@pytest.fixture(scope="module")
+def default_demo(sitl, tmp_path_factory):
+    """The demo flown with the default vehicle file: its log folder, exit status, out, err."""
     set_guid_options(sitl, 0)
-    proc = autopilots.fly(sitl, tmp_path, "--trajectory", "demo", "--set-guid-options")
-    code, out, err = autopilots.finish(proc, FLIGHT_TIMEOUT_S)
+    log_dir = tmp_path_factory.mktemp("default-demo")
+    proc = autopilots.fly(
+        sitl, log_dir, "--trajectory", "demo", "--set-guid-options", vehicle="default"
+    )
+    return log_dir, *autopilots.finish(proc, FLIGHT_TIMEOUT_S)
+
+
+def test_demo_flight_with_the_default_file_at_heading_90_lands_itself(sitl, default_demo):
+    log_dir, code, out, err = default_demo
     assert code == 0, err
     assert "mavquad: set GUID_OPTIONS 0 -> 8" in err.splitlines()
     assert "mavquad: landing: LAND: MAV_RESULT_ACCEPTED" in err.splitlines()
     assert "mavquad: the autopilot landed and disarmed the vehicle" in err.splitlines()
     assert "refused" not in err
-    flight = autopilots.metrics(tmp_path)["flight"]
-    assert flight["rmse_m"] < 0.12, out  # measured 0.039 m (take-off, step, helix; rates)
-    log = np.genfromtxt(tmp_path / "flight.csv", delimiter=",", names=True)
+    summary = json.loads((log_dir / "summary.json").read_text())
+    # learned in the take-off: MOT_THST_HOVER 0.369 against the file's 0.5 (measured 0.738)
+    assert summary["hover_thrust_scale"] == pytest.approx(0.369 / 0.5, rel=0.05)
+    flight = autopilots.metrics(log_dir)["flight"]
+    # measured 0.015 m (take-off, step, helix; rates); the matched file 0.039 in earlier runs
+    assert flight["rmse_m"] < 0.05, out
+    log = np.genfromtxt(log_dir / "flight.csv", delimiter=",", names=True)
     # planned from the start heading, not north (measured 92.5 deg: the EKF is 2-4 deg off the
     # truth), and flown at its plan's (the step turns it by 7 deg); measured within 3.5 deg
     assert math.degrees(log["yaw_ref"][0]) == pytest.approx(START_HEADING_DEG, abs=5.0)
@@ -80,6 +96,15 @@ def test_demo_flight_at_heading_90_lands_itself(sitl, tmp_path):
         assert not heartbeat.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
     finally:
         client.close()
+
+
+def test_the_default_files_demo_identifies_the_vehicle_on_ardupilots_clock(default_demo):
+    """Measured: hover share 0.3692 (MOT_THST_HOVER 0.369; the default file says 0.5), roll
+    and pitch fits 0.87 with lags of 88-98 ms; ArduPilot's boot time is tens of seconds ahead
+    of mavquad's clock."""
+    log_dir, code, _, err = default_demo
+    assert code == 0, err
+    autopilots.check_identified(log_dir, ARDUPILOT, share_rel=0.03)
 
 
 def test_killed_controller_leaves_it_level_holding_altitude(sitl, tmp_path):

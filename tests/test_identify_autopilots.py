@@ -3,9 +3,10 @@
 The user's story of issue 14: the first flight is flown with a vehicle file that is wrong (the
 default: ArduPilot's "+" model needs a hover share of 0.369 and PX4's SIH 0.490 where the
 default says 0.500), `mavquad identify` fits a file from that flight's folder, and that file
-flies the step better than the default did.  Each autopilot stamps its messages with its own
-boot time (ArduPilot's is tens of seconds in when mavquad starts), so the rate loop's fit on
-a step flight says the setpoints and the vehicle's rates were put on one clock.
+flies the step better than the default did.  (That identify finds each autopilot's hover
+thrust and fits its rate loop on its own clock from the default file's demo flight is checked
+in tests/test_ardupilot.py and tests/test_px4.py, which `make test` runs; this module is run
+by hand: its four flights an autopilot take about 2 min more.)
 
 A default file that never holds a hover leaves nothing to identify from ("no usable hover",
 as it should); then the matched file's hover is identified from instead, with the default as
@@ -31,24 +32,14 @@ import pytest
 from autopilots import ARDUPILOT, PX4
 from pymavlink import mavutil
 
-from mavquad.analysis.identify import IdentifyError, identify
-from mavquad.core.vehicle import load_vehicle
-
 pytestmark = [pytest.mark.autopilot, pytest.mark.slow]
 FLIGHT_TIMEOUT_S = 240.0  # a first flight waits ~42 s (ArduPilot) for the estimate after the boot
 KINDS = {
     "ardupilot": autopilots.on_instance(ARDUPILOT, 5, 25510),
     "px4": autopilots.on_instance(PX4, 5, 25520),
 }
-# the hover share of the autopilots' own vehicles (test_identify.py checks the files against
-# their sources): ArduPilot measured 0.369 (MOT_THST_HOVER learned), PX4 m g / (4 SIH_T_MAX)
-MATCHED_FILES = {"ardupilot": "ardupilot_plus", "px4": "px4_sih"}
 STARVED_SHARE = 0.5  # of the ticks on time: below, the flight is the host's, not the file's
 VEHICLES = {"ardupilot": ARDUPILOT.vehicle, "px4": PX4.vehicle}
-
-
-def _share(vehicle) -> float:
-    return vehicle.weight_n / (4 * vehicle.motor_thrust_max_n)
 
 
 @pytest.fixture(scope="module", params=["ardupilot", "px4"])
@@ -145,38 +136,6 @@ def _slowest_vehicle_clock(log_dir) -> float:
         if inside.sum() > 10:
             rates.append(np.polyfit(wall[inside], boot[inside], 1)[0])
     return float(min(rates))
-
-
-def test_the_default_files_hover_identifies_the_autopilots_hover_thrust(flights):
-    """Measured: ArduPilot 0.3688 (its "+" model, MOT_THST_HOVER learned: 0.369)."""
-    name, root, done, _ = flights
-    assert done.returncode == 0, done.stderr
-    vehicle = load_vehicle(root / "identified.toml")  # loads: a physical vehicle file
-    matched = load_vehicle(MATCHED_FILES[name])
-    assert _share(vehicle) == pytest.approx(_share(matched), rel=0.03)
-
-
-def test_the_rate_loop_is_fitted_on_the_autopilots_clock(flights):
-    """The default's step excites roll and pitch: setpoints (sent on mavquad's side) and the
-    vehicle's rates (stamped with its boot time) fit one rate loop only on one clock."""
-    name, root, done, codes = flights
-    assert done.returncode == 0, done.stderr
-    fitted_from = None
-    for step in ("default-step", "identified-step"):  # the first that flew the step
-        try:
-            found = identify(root / step, load_vehicle("default"))
-        except IdentifyError:
-            continue  # tripped in the take-off: no hover to identify from
-        assert found.output == "rates"
-        if {"roll", "pitch"} <= set(found.axes):
-            fitted_from = step
-            break
-    assert fitted_from is not None, "neither step flight fitted roll and pitch"
-    for fitted in found.axes.values():
-        assert fitted.fit > 0.7 and 0.002 < fitted.lag_s < 0.5, fitted
-    out = root / "from-the-step.toml"
-    assert _identify(root / fitted_from, out).returncode == 0
-    load_vehicle(out)
 
 
 def test_the_identified_file_flies_the_step_better_than_the_default(flights):
