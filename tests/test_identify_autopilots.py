@@ -3,7 +3,9 @@
 The user's story of issue 14: the first flight is flown with a vehicle file that is wrong (the
 default: ArduPilot's "+" model needs a hover share of 0.369 and PX4's SIH 0.490 where the
 default says 0.500), `mavquad identify` fits a file from that flight's folder, and that file
-flies the step better than the default did.  (That identify finds each autopilot's hover
+flies the step with nothing left to learn and at least as well as the default did (which
+learns the hover thrust in its take-off since issue 14, so it is no longer far worse).  (That
+identify finds each autopilot's hover
 thrust and fits its rate loop on its own clock from the default file's demo flight is checked
 in tests/test_ardupilot.py and tests/test_px4.py, which `make test` runs; this module is run
 by hand: its four flights an autopilot take about 2 min more.)
@@ -138,11 +140,18 @@ def _slowest_vehicle_clock(log_dir) -> float:
     return float(min(rates))
 
 
-def test_the_identified_file_flies_the_step_better_than_the_default(flights):
-    """A default flight that does not finish counts as worse than any that does.  Judged only
-    on flights the SITL kept real time in (>= 0.8 in every 2 s): on a starved host both files
-    trip the guard in the take-off (measured: ArduPilot at 0.36 x real time, identified file,
-    79 deg of estimated tilt with 0.1 deg measured)."""
+OVERSHOOT_NOISE_PCT = 1.0  # two files' steps on ArduPilot: worst axis 1.57 / 1.75 % (x 0.6 /
+# 0.2, y 1.6 / 0.9, z 1.4 / 1.75): the noise between flights, not the files
+LEARNED_SCALE_TOLERANCE = 0.03  # measured 1.001 (ArduPilot), 1.004 (PX4); default 0.739, 0.991
+
+
+def test_the_identified_file_needs_no_learning_and_flies_the_step_as_well(flights):
+    """The hover thrust learned with the identified file is the file's own; its step's worst
+    overshoot is the default's or better, but for the flights' noise (a default flight that
+    does not finish counts as worse than any that does).  Judged only on flights the SITL kept
+    real time in (>= 0.8 in every 2 s): on a starved host both files trip the guard in the
+    take-off (measured: ArduPilot at 0.36 x real time, identified file, 79 deg of estimated
+    tilt with 0.1 deg measured)."""
     name, root, done, codes = flights
     assert done.returncode == 0, done.stderr
     slowest = min(_slowest_vehicle_clock(root / n) for n in ("default-step", "identified-step"))
@@ -150,7 +159,9 @@ def test_the_identified_file_flies_the_step_better_than_the_default(flights):
         pytest.skip(f"the {name} SITL ran at {slowest:.2f} x real time: no flight to judge")
     code, err = codes["identified-step"]
     assert code == 0, err[-3000:]
+    learned = json.loads((root / "identified-step" / "summary.json").read_text())
+    assert learned["hover_thrust_scale"] == pytest.approx(1.0, abs=LEARNED_SCALE_TOLERANCE)
     default_worst = _worst_overshoot(root / "default-step")
     identified_worst = _worst_overshoot(root / "identified-step")
     assert identified_worst is not None
-    assert default_worst is None or identified_worst < default_worst
+    assert default_worst is None or identified_worst < default_worst + OVERSHOOT_NOISE_PCT
