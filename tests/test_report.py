@@ -65,6 +65,17 @@ def test_another_vehicles_messages_on_the_link_are_not_the_flight(tmp_path):
     assert all(np.array_equal(log[k], clean[k]) for k in log)
 
 
+def test_a_setpoint_to_all_systems_names_no_vehicle(tmp_path):
+    """A GCS's SET_POSITION_TARGET_LOCAL_NED to system 0 first: the vehicle is the positions'."""
+    gcs = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+    to_all = gcs.set_position_target_local_ned_encode(0, 0, 0, 1, 0xFFF, *[0.0] * 11)  # all ignored
+    body = write_tlog(tmp_path / "two.tlog", other=True).read_bytes()
+    path = tmp_path / "broadcast.tlog"
+    path.write_bytes(struct.pack(">Q", 1_699_999_999_000_000) + to_all.pack(gcs) + body)
+    log = read_tlog(path)
+    assert np.allclose(log["x"] - log["x_ref"], OFFSET_M)
+
+
 def test_tlog_ends_where_the_vehicle_restarted(tmp_path):
     log = read_tlog(write_tlog(tmp_path / "restart.tlog", back_at=30))
     assert len(log["t"]) == 25

@@ -31,26 +31,29 @@ SETPOINTS = ("SET_ATTITUDE_TARGET", "SET_ACTUATOR_CONTROL_TARGET", "SET_POSITION
 
 
 def vehicle_system(path: str | Path) -> int | None:
-    """The system id of the vehicle a tlog is of: the one its first setpoint was sent to, else
-    the first to send LOCAL_POSITION_NED; None if neither is in it.  A link may carry other
-    systems' messages too (another vehicle's, which PX4 and MAVLink routers relay), each on its
-    own clock: read together, one vehicle's time_boot_ms goes back against the other's."""
+    """The system id of the vehicle a tlog is of: the one its first setpoint was sent to (0,
+    broadcast, names none), else the first to send LOCAL_POSITION_NED; None if neither is in
+    it.  A link may carry other systems' messages too (another vehicle's, which PX4 and MAVLink
+    routers relay), each on its own clock: read together, one vehicle's time_boot_ms goes back
+    against the other's."""
     reader = mavutil.mavlink_connection(str(path))
     first_position = None
     while (msg := reader.recv_match(type=[*SETPOINTS, "LOCAL_POSITION_NED"])) is not None:
-        if msg.get_type() in SETPOINTS:
+        if msg.get_type() in SETPOINTS and msg.target_system:
             reader.close()
             return msg.target_system
-        if first_position is None:
+        if first_position is None and msg.get_type() == "LOCAL_POSITION_NED":
             first_position = msg.get_srcSystem()
     reader.close()
     return first_position
 
 
 def of_vehicle(msg, system: int | None) -> bool:
-    """Whether msg is the vehicle's own or a setpoint sent to it (system None: any)."""
+    """Whether msg is the vehicle's own or a setpoint sent to it or to all (system None: any)."""
     target = getattr(msg, "target_system", None)
-    return system is None or (msg.get_srcSystem() if target is None else target) == system
+    if system is None or target == 0:
+        return True
+    return (msg.get_srcSystem() if target is None else target) == system
 
 
 def read_tlog(path: str | Path) -> dict[str, np.ndarray]:
