@@ -39,9 +39,11 @@ experiments: $(BIN)/.installed-run
 # were starved until the guard tripped. They run in two lanes at once, ArduPilot's in one and
 # the two PX4 sessions (its flights, then the profile's checks on a PX4 boot of their own) one
 # after the other in the other: at most one PX4 boot, one ArduPilot and two flights on the two
-# cores (three sessions at once put two PX4 boots and three flights there). Not here:
-# tests/test_identify_autopilots.py (run by hand, `pytest -m autopilot` on it: about 2 min of
-# flights an autopilot, in each lane, which would take make test past 15 min).
+# cores (three sessions at once put two PX4 boots and three flights there). Each lane's demo is
+# flown with the default vehicle file and identified from. Not here:
+# tests/test_identify_autopilots.py (the identified file's step, run by hand, `pytest -m
+# autopilot` on it: about 2 min of flights an autopilot, in each lane, which would take make
+# test past 15 min).
 AUTOPILOT_LANES := ardupilot px4,px4_profile
 ALONE_MODULES := sitl_hardening flood rotorpy campaign
 test: $(BIN)/.installed
