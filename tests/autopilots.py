@@ -356,13 +356,23 @@ def _take_off_auto(client: Client, kind: Kind) -> None:
 
 
 def land_own(sitl: AutopilotSitl) -> None:
-    """The autopilot's own LAND, from wherever it flies, until it disarmed on the ground."""
+    """The autopilot's own LAND, from wherever it flies, until it disarmed on the ground; the
+    command sent again once if unanswered (PX4 once left it so after its own take-off)."""
     client = observe(sitl)
     kind = sitl.kind
     try:
         mode = (ARDUPILOT_LAND,) if kind.name == "ardupilot" else PX4_AUTO_LAND
-        land = client.command(mavlink2.MAV_CMD_DO_SET_MODE, 1, *mode, target_system=kind.system_id)
-        assert land.result == mavlink2.MAV_RESULT_ACCEPTED
+
+        def land():
+            return client.command(
+                mavlink2.MAV_CMD_DO_SET_MODE, 1, *mode, target_system=kind.system_id
+            )
+
+        try:
+            ack = land()
+        except AssertionError:  # unanswered
+            ack = land()
+        assert ack.result == mavlink2.MAV_RESULT_ACCEPTED
         heartbeat(client, kind, lambda m: not m.base_mode & _ARMED, timeout=60.0)
     finally:
         client.close()
