@@ -30,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # the SITL harnesses the tests fly with
 
 import autopilots  # noqa: E402
+import table_output  # noqa: E402
 
 from mavquad.analysis.flightlog import read_csv  # noqa: E402
 from mavquad.analysis.identify import vehicle_toml  # noqa: E402
@@ -184,9 +185,7 @@ def _delay(text: str) -> float | None:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--markdown", action="store_true", help="print the README's table")
-    parser.add_argument("--from-json", help="print the table of a --json run, fly nothing")
+    table_output.add_flags(parser)
     parser.add_argument("--autopilot", choices=sorted(KINDS), default="px4")
     parser.add_argument("--vehicle", default="px4_sih", help="the vehicle file to vary")
     parser.add_argument(
@@ -196,18 +195,14 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=20.0, help="of each hover, s")
     parser.add_argument("--out", help="keep the flights' logs here (default: a temporary folder)")
     args = parser.parse_args()
-    if args.from_json:
-        result = json.loads(Path(args.from_json).read_text())
-    else:
+
+    def fly() -> dict:
         out = Path(args.out or tempfile.mkdtemp(prefix="mavquad-rate-lead-"))
         out.mkdir(parents=True, exist_ok=True)
         delays = [_delay(text) for text in args.delays.split(",")]
-        result = run(args.autopilot, args.vehicle, delays, args.reps, args.duration, out)
-    if args.json or not args.markdown:
-        print(json.dumps(result, indent=2))
-    if args.markdown:
-        print(markdown(result))
-    return 0
+        return run(args.autopilot, args.vehicle, delays, args.reps, args.duration, out)
+
+    return table_output.emit(args, fly, markdown)
 
 
 if __name__ == "__main__":

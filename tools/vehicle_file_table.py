@@ -36,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # the SITL harnesses the tests fly with
 
 import autopilots  # noqa: E402
+import table_output  # noqa: E402
 from sitl_harness import Watched  # noqa: E402
 
 from mavquad.analysis.flightlog import read_csv  # noqa: E402
@@ -250,23 +251,17 @@ def _cells(row: dict) -> list[str]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--markdown", action="store_true", help="print the README's table")
-    parser.add_argument("--from-json", help="print the table of a --json run, fly nothing")
+    table_output.add_flags(parser)
     parser.add_argument("--autopilots", default="sitl,ardupilot,px4")
     parser.add_argument("--out", help="keep the flights' logs here (default: a temporary folder)")
     args = parser.parse_args()
-    if args.from_json:
-        results = json.loads(Path(args.from_json).read_text())
-    else:
+
+    def fly() -> dict:
         out = Path(args.out or tempfile.mkdtemp(prefix="mavquad-vehicle-files-"))
         out.mkdir(parents=True, exist_ok=True)
-        results = run(args.autopilots.split(","), out)
-    if args.json or not args.markdown:
-        print(json.dumps(results, indent=2))
-    if args.markdown:
-        print(markdown(results))
-    return 0
+        return run(args.autopilots.split(","), out)
+
+    return table_output.emit(args, fly, markdown)
 
 
 if __name__ == "__main__":
