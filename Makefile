@@ -40,7 +40,7 @@ experiments: $(BIN)/.installed-run
 # the two PX4 sessions (its flights, then the profile's checks on a PX4 boot of their own) one
 # after the other in the other: at most one PX4 boot, one ArduPilot and two flights on the two
 # cores (three sessions at once put two PX4 boots and three flights there). Each lane's demo is
-# flown with the default vehicle file and identified from. Not here:
+# identified from (ArduPilot's flown with the default vehicle file). Not here:
 # tests/test_identify_autopilots.py (the identified file's step, run by hand, `pytest -m
 # autopilot` on it: about 2 min of flights an autopilot, in each lane, which would take make
 # test past 15 min).

@@ -77,9 +77,12 @@ def _plot(args) -> int:
 
 def _identify(args) -> int:
     from mavquad.analysis.identify import write_identified
-    from mavquad.core.vehicle import load_vehicle
+    from mavquad.core.vehicle import FLOWN_VEHICLE, load_vehicle
 
-    write_identified(Path(args.log_dir), load_vehicle(args.vehicle), Path(args.out))
+    log_dir = Path(args.log_dir)
+    flown = log_dir / FLOWN_VEHICLE
+    base = args.vehicle or (flown if flown.is_file() else "default")
+    write_identified(log_dir, load_vehicle(base), Path(args.out))
     print(Path(args.out).read_text(), end="")
     return 0
 
@@ -133,7 +136,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     ident = sub.add_parser("identify", help="estimate a vehicle file from a `fly --log` folder")
     ident.add_argument("log_dir")
-    ident.add_argument("--vehicle", default="default", help="base vehicle: name or TOML path")
+    ident.add_argument(
+        "--vehicle",
+        help="base vehicle, the file the flight was flown with: name or TOML path (default: "
+        "the folder's vehicle.toml, which `mavquad fly` writes; without one, default)",
+    )
     ident.add_argument("--out", required=True, help="vehicle TOML to write")
     ident.set_defaults(func=_identify)
 

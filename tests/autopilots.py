@@ -187,10 +187,11 @@ def finish(proc: subprocess.Popen, timeout_s: float) -> tuple[int, str, str]:
 
 
 def check_identified(log_dir: Path, kind: Kind, share_rel: float) -> None:
-    """`mavquad identify` on a flight of kind flown with the default file: a file that loads,
-    the hover share of kind's own vehicle file (within share_rel), and the rate loop fitted on
-    roll and pitch (the step excites them), which needs the setpoints (stamped on mavquad's
-    clock) and the vehicle's rates (on its boot time) on one clock."""
+    """`mavquad identify` on a flight of kind (its base: the file flown, the folder's
+    vehicle.toml): a file that loads, the hover share of kind's own vehicle file (within
+    share_rel), and the rate loop fitted on roll and pitch (the step excites them), which needs
+    the setpoints (stamped on mavquad's clock) and the vehicle's rates (on its boot time) on
+    one clock."""
     out = log_dir / "identified.toml"
     done = subprocess.run(
         [sys.executable, "-m", "mavquad.cli", "identify", str(log_dir), "--out", str(out)],
@@ -204,7 +205,7 @@ def check_identified(log_dir: Path, kind: Kind, share_rel: float) -> None:
     share = identified.weight_n / (4 * identified.motor_thrust_max_n)
     own_share = own.weight_n / (4 * own.motor_thrust_max_n)
     assert share == pytest.approx(own_share, rel=share_rel), (share, own_share)
-    found = identify(log_dir, load_vehicle("default"))
+    found = identify(log_dir, load_vehicle(log_dir / "vehicle.toml"))  # the file flown
     assert found.output == "rates" and {"roll", "pitch"} <= set(found.axes)
     for axis in ("roll", "pitch"):
         fitted = found.axes[axis]

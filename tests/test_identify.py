@@ -22,9 +22,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mavquad.analysis import identify as identify_module
 from mavquad.analysis.flightlog import read_csv, write_csv
-from mavquad.analysis.identify import vehicle_toml
 from mavquad.core.mixer import Mixer
-from mavquad.core.vehicle import GRAVITY_MPS2, load_vehicle, vehicle_from_mapping
+from mavquad.core.vehicle import GRAVITY_MPS2, load_vehicle, vehicle_from_mapping, vehicle_toml
 from mavquad.loopback import ROOT, free_udp_port, stop
 
 PYTHON = sys.executable
@@ -90,6 +89,19 @@ def hover(tmp_path_factory):
     done = _identify(str(log_dir), "--vehicle", "default", "--out", str(out))
     assert done.returncode == 0, done.stderr
     return log_dir, out
+
+
+def test_the_file_flown_is_the_base_unless_another_is_given(tmp_path):
+    """`mavquad fly --vehicle crazyflie`, then `mavquad identify LOGDIR` with no --vehicle: the
+    base is the folder's vehicle.toml (the file flown), so the mass is the crazyflie's; the
+    default file as the base would turn the crazyflie's thrust into that of a 1.4 kg vehicle."""
+    log_dir, _ = _fly(tmp_path, "crazyflie-hover", "crazyflie", "hover")
+    assert load_vehicle(log_dir / "vehicle.toml") == CRAZYFLIE
+    out = tmp_path / "identified.toml"
+    done = _identify(str(log_dir), "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    assert load_vehicle(out).mass_kg == pytest.approx(CRAZYFLIE.mass_kg, rel=0.02)
+    assert "base vehicle 'crazyflie'" in out.read_text()
 
 
 @pytest.mark.slow  # three lockstep flights: ~40 s

@@ -102,8 +102,11 @@ def _starved(log_dir) -> str | None:
 
 
 def _identify(log_dir, out) -> subprocess.CompletedProcess:
+    """`mavquad identify` with the default file as the base (the user's story), whichever file
+    the folder's flight was flown with."""
     return subprocess.run(
-        [sys.executable, "-m", "mavquad.cli", "identify", str(log_dir), "--out", str(out)],
+        [sys.executable, "-m", "mavquad.cli", "identify", str(log_dir), "--out", str(out)]
+        + ["--vehicle", "default"],
         capture_output=True,
         text=True,
         timeout=60,

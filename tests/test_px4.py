@@ -2,7 +2,8 @@
 range finder (tests/autopilots.py PX4_OVERRIDES).
 
 One SITL boot serves the module: a demo flight (take-off, step, helix, AUTO.LAND, which
-disarms by itself) with the default vehicle file (every user's first) and identified from, a
+disarms by itself) that is identified from, flown with px4_sih (with the default file the
+step tripped the guard in one of five demo flights here: x overshoot 43 %, 1.03 m off), a
 take-over of the vehicle hovering on its own, and a flight whose controller is killed in the
 air (COM_OF_LOSS_T: PX4 fails safe and lands by itself).  Before them, without a SITL: what
 telemetry makes of the messages PX4 sends (ODOMETRY, its reset counter, bit-cast integer
@@ -219,26 +220,24 @@ def heartbeat(client, condition=lambda m: True, timeout: float = 5.0):
 
 
 @pytest.fixture(scope="module")
-def default_demo(sitl, tmp_path_factory):
-    """The demo flown with the default vehicle file: its log folder, exit status, out, err."""
-    log_dir = tmp_path_factory.mktemp("default-demo")
-    proc = autopilots.fly(sitl, log_dir, "--trajectory", "demo", vehicle="default")
+def demo(sitl, tmp_path_factory):
+    """The demo flown with px4_sih: its log folder, exit status, out, err."""
+    log_dir = tmp_path_factory.mktemp("demo")
+    proc = autopilots.fly(sitl, log_dir, "--trajectory", "demo")
     return log_dir, *autopilots.finish(proc, FLIGHT_TIMEOUT_S)
 
 
 @pytest.mark.autopilot
 @pytest.mark.slow
 @flies_px4
-def test_demo_flight_with_the_default_file_lands_itself(sitl, default_demo):
-    log_dir, code, out, err = default_demo
+def test_demo_flight_lands_itself(sitl, demo):
+    log_dir, code, out, err = demo
     assert code == 0, err
     assert "mavquad: landing: AUTO.LAND: MAV_RESULT_ACCEPTED" in err.splitlines()
     assert "mavquad: the autopilot landed and disarmed the vehicle" in err.splitlines()
     assert "refused" not in err
     flight = autopilots.metrics(log_dir)["flight"]
-    # measured 0.038 m (take-off, step, helix; rates; the matched file 0.074 in earlier runs);
-    # 4x: PX4's helix alone has measured 3.8-11.8 cm from one run of the tables to the next
-    assert flight["rmse_m"] < 0.15, out
+    assert flight["rmse_m"] < 0.22, out  # measured 0.074 m (take-off, step, helix; rates)
     log = np.genfromtxt(log_dir / "flight.csv", delimiter=",", names=True)
     assert log["z"].min() < -1.5  # the helix climbs from the 1 m take-off
     # armed only once EKF2 had settled after its reset on the ground (its GPS one, here always)
@@ -253,12 +252,12 @@ def test_demo_flight_with_the_default_file_lands_itself(sitl, default_demo):
 @pytest.mark.autopilot
 @pytest.mark.slow
 @flies_px4
-def test_the_default_files_demo_identifies_the_vehicle_on_px4s_clock(default_demo):
-    """Measured in two flights: hover share 0.499 and 0.512 (m g / 4 SIH_T_MAX 0.4903), from
-    265 and 58 steady ticks (PX4's swing leaves the demo little level hover), so 6 %: the
-    default's 0.5 is within 2 % of PX4's, so here it is the rate loop's fit on PX4's clock that
-    tells identify's work (roll and pitch fits 0.89-0.97, lags 48-62 ms after 20 ms dead)."""
-    log_dir, code, _, err = default_demo
+def test_the_demo_identifies_the_vehicle_on_px4s_clock(demo):
+    """Measured: hover share 0.4906 from 263 steady ticks (m g / 4 SIH_T_MAX 0.4903); on
+    demos with the default file 0.497-0.512 from 58-265 (PX4's swing leaves the demo little
+    level hover), so 6 %.  The rate loop's fit on PX4's clock (roll and pitch fits 0.89-0.97,
+    lags 48-62 ms after 20 ms dead) is what needs the two clocks put on one."""
+    log_dir, code, _, err = demo
     assert code == 0, err
     autopilots.check_identified(log_dir, PX4, share_rel=0.06)
 

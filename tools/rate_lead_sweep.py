@@ -33,8 +33,7 @@ import autopilots  # noqa: E402
 import table_output  # noqa: E402
 
 from mavquad.analysis.flightlog import read_csv  # noqa: E402
-from mavquad.analysis.identify import vehicle_toml  # noqa: E402
-from mavquad.core.vehicle import load_vehicle  # noqa: E402
+from mavquad.core.vehicle import load_vehicle, vehicle_toml  # noqa: E402
 
 FLIGHT_TIMEOUT_S = 300.0
 SETTLE_S = 2.0  # of the hover, before its swing is measured

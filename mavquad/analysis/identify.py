@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import json
 import math
-import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -49,7 +48,7 @@ from scipy.signal import lfilter
 from mavquad.analysis.flightlog import read_csv
 from mavquad.analysis.tlog import of_vehicle, vehicle_system
 from mavquad.core.mixer import Mixer
-from mavquad.core.vehicle import GRAVITY_MPS2, Vehicle, vehicle_from_mapping
+from mavquad.core.vehicle import GRAVITY_MPS2, Vehicle, vehicle_toml
 
 AXES = ("roll", "pitch", "yaw")
 NEEDED_COLUMNS = ("t", "z", "vz", "roll", "pitch", "p", "q", "r", "thrust_n", "m1", "m2")
@@ -456,25 +455,6 @@ def _physical_inertia(
 
 def _fmt3(values) -> str:
     return "[" + ", ".join(f"{v:.6g}" for v in values) + "]"
-
-
-def vehicle_toml(vehicle: Vehicle, comments: list[str]) -> str:
-    """A vehicle file (the format of mavquad/core/vehicles) with comment lines on top."""
-    lines = [f"# {line}" if line else "#" for line in comments]
-    for key in Vehicle.__dataclass_fields__:
-        value = getattr(vehicle, key)
-        if value is None:  # an optional field not given
-            continue
-        if isinstance(value, str):
-            text = f'"{value}"'
-        elif isinstance(value, tuple):
-            text = "[" + ", ".join(f"{v:.6g}" for v in value) + "]"
-        else:
-            text = f"{value:.6g}"
-        lines.append(f"{key} = {text}")
-    text = "\n".join(lines) + "\n"
-    vehicle_from_mapping(tomllib.loads(text), "identified vehicle")  # it must load back
-    return text
 
 
 def describe(base: Vehicle, found: Identification, log_dir: Path) -> list[str]:

@@ -163,3 +163,25 @@ def load_vehicle(name_or_path: str | Path = "default") -> Vehicle:
     except tomllib.TOMLDecodeError as exc:
         raise VehicleError(f"{text_source}: invalid TOML: {exc}") from None
     return vehicle_from_mapping(data, text_source)
+
+
+FLOWN_VEHICLE = "vehicle.toml"  # in a `mavquad fly --log` folder: the vehicle file flown
+
+
+def vehicle_toml(vehicle: Vehicle, comments: list[str]) -> str:
+    """A vehicle file (the format of mavquad/core/vehicles) with comment lines on top."""
+    lines = [f"# {line}" if line else "#" for line in comments]
+    for key in Vehicle.__dataclass_fields__:
+        value = getattr(vehicle, key)
+        if value is None:  # an optional field not given
+            continue
+        if isinstance(value, str):
+            text = f'"{value}"'
+        elif isinstance(value, tuple):
+            text = "[" + ", ".join(repr(float(v)) for v in value) + "]"
+        else:
+            text = repr(float(value))  # the shortest text that reads back the same number
+        lines.append(f"{key} = {text}")
+    text = "\n".join(lines) + "\n"
+    vehicle_from_mapping(tomllib.loads(text), "written vehicle")  # it must load back
+    return text

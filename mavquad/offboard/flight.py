@@ -89,6 +89,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mavquad.control.config import ControllerConfig
 from mavquad.core.frames import tilt_rad
+from mavquad.core.vehicle import FLOWN_VEHICLE, vehicle_toml
 from mavquad.heap import freeze_heap
 from mavquad.mavlink.client import VehicleClient
 from mavquad.mavlink.commands import result_name
@@ -456,10 +457,14 @@ class Flight:
         self._tasks.append(self._loop_task)
 
     def _open_logs(self) -> None:
-        """A vehicle answered: make the log folder and start flight.tlog (not before, so a
-        wrong --connect leaves nothing behind)."""
+        """A vehicle answered: make the log folder, write the vehicle file flown (vehicle.toml,
+        `mavquad identify`'s base) and start flight.tlog (not before, so a wrong --connect
+        leaves nothing behind)."""
         try:
             self.log_dir.mkdir(parents=True, exist_ok=True)
+            (self.log_dir / FLOWN_VEHICLE).write_text(
+                vehicle_toml(self.vehicle, ["the vehicle file this flight was flown with"])
+            )
         except OSError as exc:
             raise FlightError(f"cannot create --log {self.log_dir}: {exc}", EXIT_USAGE) from None
         tlog = self.log_dir / "flight.tlog"
