@@ -32,7 +32,8 @@ from mavquad.planning.trajectories import TAKEOFF_ALTITUDE_M
 DESCRIPTION = """\
 Fly a MAVLink vehicle offboard (mavquad-sitl, PX4, ArduPilot): wait for its heartbeat, arm,
 take off, fly the trajectory with the MPC or LQR controller, land, disarm; write the logs
-(flight.csv, flight.tlog, metrics.json, summary.json) and print a summary."""
+(flight.csv, flight.tlog, metrics.json, summary.json; vehicle.toml, the vehicle file flown) and
+print a summary."""
 EXAMPLES = """\
 examples:
   mavquad-sitl &              # the built-in SITL; it sends to udp 14540, where fly listens
