@@ -186,6 +186,13 @@ def finish(proc: subprocess.Popen, timeout_s: float) -> tuple[int, str, str]:
     return proc.returncode, out, err
 
 
+def identify_cli(log_dir: Path, out: Path, *args: str) -> subprocess.CompletedProcess:
+    """`mavquad identify log_dir --out out *args`, as a user runs it."""
+    command = [sys.executable, "-m", "mavquad.cli", "identify", str(log_dir), "--out", str(out)]
+    command += args
+    return subprocess.run(command, capture_output=True, text=True, timeout=60, check=False)
+
+
 def check_identified(log_dir: Path, kind: Kind, share_rel: float) -> None:
     """`mavquad identify` on a flight of kind (its base: the file flown, the folder's
     vehicle.toml): a file that loads, the hover share of kind's own vehicle file (within
@@ -193,13 +200,7 @@ def check_identified(log_dir: Path, kind: Kind, share_rel: float) -> None:
     the setpoints (stamped on mavquad's clock) and the vehicle's rates (on its boot time) on
     one clock."""
     out = log_dir / "identified.toml"
-    done = subprocess.run(
-        [sys.executable, "-m", "mavquad.cli", "identify", str(log_dir), "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=False,
-    )
+    done = identify_cli(log_dir, out)
     assert done.returncode == 0, done.stderr
     identified, own = load_vehicle(out), load_vehicle(kind.vehicle)
     share = identified.weight_n / (4 * identified.motor_thrust_max_n)

@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 
 import autopilots
 import numpy as np
@@ -104,14 +103,7 @@ def _starved(log_dir) -> str | None:
 def _identify(log_dir, out) -> subprocess.CompletedProcess:
     """`mavquad identify` with the default file as the base (the user's story), whichever file
     the folder's flight was flown with."""
-    return subprocess.run(
-        [sys.executable, "-m", "mavquad.cli", "identify", str(log_dir), "--out", str(out)]
-        + ["--vehicle", "default"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=False,
-    )
+    return autopilots.identify_cli(log_dir, out, "--vehicle", "default")
 
 
 def _worst_overshoot(log_dir) -> float | None:

@@ -33,6 +33,7 @@ import autopilots  # noqa: E402
 import table_output  # noqa: E402
 
 from mavquad.analysis.flightlog import read_csv  # noqa: E402
+from mavquad.core.frames import tilt_rad  # noqa: E402
 from mavquad.core.vehicle import load_vehicle, vehicle_toml  # noqa: E402
 
 FLIGHT_TIMEOUT_S = 300.0
@@ -58,7 +59,7 @@ def swing(t: np.ndarray, roll: np.ndarray, pitch: np.ndarray) -> dict:
     spectrum = np.abs(np.fft.rfft(larger))
     frequencies = np.fft.rfftfreq(len(larger), period_s)
     fast = frequencies >= SWING_MIN_HZ
-    tilt = np.degrees(np.arccos(np.cos(roll) * np.cos(pitch)))
+    tilt = np.degrees(tilt_rad(roll, pitch))
     return {
         "roll_std_deg": float(degrees["roll"].std()),
         "pitch_std_deg": float(degrees["pitch"].std()),
