@@ -108,6 +108,10 @@ class SitlConfig:
         "it is on the ground while armed, and it refuses a disarm not forced (ArduPilot after "
         "a hard landing)",
     )
+    # a link that loses the first TIMESYNC answers, or an autopilot that never answers (inf)
+    timesync_from_s: float = _opt(
+        0.0, "fault: answer no TIMESYNC before this many s of the vehicle's time (inf: never)"
+    )
     wind: dict = field(default_factory=dict, metadata={"table": True})
     noise: dict = field(default_factory=dict, metadata={"table": True})
 
@@ -142,6 +146,9 @@ class SitlConfig:
             _check(name, getattr(self, name), lambda v: v >= 0, ">= 0 (0 disables)")
         for name in ("hold_before_land_s", "ready_delay_s"):
             _check(name, getattr(self, name), lambda v: v >= 0, ">= 0")
+        if isinstance(self.timesync_from_s, bool) or not self.timesync_from_s >= 0:
+            got = self.timesync_from_s
+            raise ValueError(f"timesync_from_s must be >= 0 (inf: never), got {got!r}")
         _check("start_yaw_deg", self.start_yaw_deg, lambda v: True, "finite")
         _check("home_lat_deg", self.home_lat_deg, lambda v: -90 < v < 90, "in (-90, 90)")
         _check("home_lon_deg", self.home_lon_deg, lambda v: -180 <= v <= 180, "in [-180, 180]")

@@ -145,9 +145,11 @@ class Inbox:
         )
 
     def _on_timesync(self, link: str, msg) -> None:
-        """Answer a request (tc1 == 0) as PX4 does: tc1 = our clock in ns, ts1 echoed."""
-        if msg.tc1 == 0:
-            reply = mavlink2.MAVLink_timesync_message(self.server.vehicle_time_ns(), msg.ts1)
+        """Answer a request (tc1 == 0) as PX4 does: tc1 = our clock in ns, ts1 echoed (none
+        before `timesync_from_s`)."""
+        now_ns = self.server.vehicle_time_ns()
+        if msg.tc1 == 0 and now_ns >= self.server.config.timesync_from_s * 1e9:
+            reply = mavlink2.MAVLink_timesync_message(now_ns, msg.ts1)
             self.server.links[link].send(reply)
 
     def _on_ping(self, link: str, msg) -> None:

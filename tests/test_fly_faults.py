@@ -20,6 +20,7 @@ from test_integration import fly_command, run_fly, start_sitl
 from mavquad.analysis.flightlog import read_csv
 from mavquad.loopback import free_udp_port, spawn, start_relay, stop
 from mavquad.mavlink.telemetry import Telemetry
+from mavquad.offboard.preflight import ROUND_TRIP_TIMEOUT_S
 
 
 def _key_file(tmp_path):
@@ -30,16 +31,29 @@ def _key_file(tmp_path):
 
 
 def _fly_through_relay(
-    tmp_path, name: str, trajectory: str, relay_args, fly_args, profile: str = "generic"
+    tmp_path,
+    name: str,
+    trajectory: str,
+    relay_args,
+    fly_args,
+    profile: str = "generic",
+    sitl_args=(),
 ):
-    """SITL -> relay -> controller in real time: (controller run, summary, metrics, SITL stats
-    with its log as "output")."""
+    """SITL (with sitl_args) -> relay -> controller in real time: (controller run, summary,
+    metrics, SITL stats with its log as "output")."""
     relay_port, port = free_udp_port(), free_udp_port()
     log_dir, stats_file = tmp_path / name, tmp_path / f"{name}-sitl.json"
     sitl_log = tmp_path / f"{name}-sitl.log"
     relay = start_relay(relay_port, port, "--seed", "1", *relay_args)
     sitl = start_sitl(
-        relay_port, profile, False, None, "--stats-file", str(stats_file), log_path=sitl_log
+        relay_port,
+        profile,
+        False,
+        None,
+        "--stats-file",
+        str(stats_file),
+        *sitl_args,
+        log_path=sitl_log,
     )
     try:
         done = run_fly(port, log_dir, trajectory, False, *fly_args)
@@ -128,16 +142,25 @@ HELIX = ("--duration", "8")  # one turn of the helix
 # a fresh-clone CI run (two test workers) measured 9.0 mm once, against 0.3 mm clean; the
 # bound was 3 mm: a host's stall, still far below the metres of a delay left uncompensated
 STALLED_RMSE_M = 0.02
+# no TIMESYNC answer before this much of the vehicle's time: later than `mavquad fly` is ready
+# to take off (measured: 2.9 s), sooner than it gives up waiting (ROUND_TRIP_TIMEOUT_S later)
+FIRST_ANSWER_S = 6.0
 
 
 def test_helix_through_loss_and_delay_with_compensation(tmp_path):
     """20 % loss and 20 ms each way, the delay measured by TIMESYNC and compensated over the
     round trip, each sample placed by its own time stamp: the helix is flown within 2x of the
     clean run (measured: clean 0.3 mm, impaired 0.4-0.6 mm), or within STALLED_RMSE_M when a
-    loaded host's stalls (a held setpoint) add more than that; uncompensated it is metres."""
+    loaded host's stalls (a held setpoint) add more than that; uncompensated it is metres.
+    The first answers lost (none in the vehicle's first FIRST_ANSWER_S), the flight waits for
+    one: a take-off started uncompensated oscillated to the guard's tilt limit (67 deg)."""
     _, clean_summary, _, _ = _fly_through_relay(tmp_path, "clean", "helix", (), HELIX)
     impaired = ("--loss", "0.2", "--delay-ms", "20")
-    _, summary, _, _ = _fly_through_relay(tmp_path, "impaired", "helix", impaired, HELIX)
+    late_answers = ("--timesync-from-s", str(FIRST_ANSWER_S))
+    done, summary, _, _ = _fly_through_relay(
+        tmp_path, "impaired", "helix", impaired, HELIX, sitl_args=late_answers
+    )
+    assert "waiting for the link's round trip" in done.stderr
     clean, rmse, delay = (
         clean_summary["pattern"]["rmse_m"],
         summary["pattern"]["rmse_m"],
@@ -150,6 +173,22 @@ def test_helix_through_loss_and_delay_with_compensation(tmp_path):
     assert 35 <= delay["round_trip_ms"] <= 80  # 2 x 20 ms plus the hosts' own
     # what the loop compensates is the measured round trip (as of the last second's update)
     assert delay["compensated_ms"] == pytest.approx(delay["round_trip_ms"], abs=5.0)
+    assert delay["compensated_at_start_ms"] == pytest.approx(delay["round_trip_ms"], abs=20.0)
+
+
+def test_a_vehicle_that_never_answers_timesync_is_flown_uncompensated_after_a_warning(tmp_path):
+    """No TIMESYNC answer (an autopilot without it): after ROUND_TRIP_TIMEOUT_S the flight goes
+    on with nothing compensated, and says so (a direct loopback link: nothing to compensate)."""
+    port, sitl_log = free_udp_port(), tmp_path / "sitl.log"
+    sitl = start_sitl(port, "generic", False, None, "--timesync-from-s", "inf", log_path=sitl_log)
+    try:
+        done = run_fly(port, tmp_path, "hover", False, "--duration", "2")
+    finally:
+        stop(sitl)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert f"no TIMESYNC answer within {ROUND_TRIP_TIMEOUT_S:g} s" in done.stderr
+    delay = json.loads((tmp_path / "summary.json").read_text())["delay"]
+    assert delay["source"] == "none" and delay["compensated_at_start_ms"] == 0.0
 
 
 @pytest.mark.parametrize("profile", ["generic", "px4"])

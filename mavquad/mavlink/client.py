@@ -20,6 +20,7 @@ from mavquad.mavlink.telemetry import AUTOPILOT_COMPONENT, Telemetry
 FORCE_DISARM = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in the air
 HEARTBEAT_PERIOD_S = 1.0
 TIMESYNC_PERIOD_S = 1.0
+TIMESYNC_FIRST_PERIOD_S = 0.2  # until one is answered: the delay is known before flying
 
 
 class ParameterError(Exception):
@@ -122,9 +123,12 @@ class VehicleClient:
             await asyncio.sleep(HEARTBEAT_PERIOD_S)
 
     async def timesync(self, on_round_trip) -> None:
-        """A TIMESYNC request once a second, until cancelled; on_round_trip(seconds or None)
-        after each with the link's measured round trip (`Telemetry.round_trip_s`)."""
+        """A TIMESYNC request once a second (every TIMESYNC_FIRST_PERIOD_S until one is
+        answered), until cancelled; on_round_trip(seconds or None) after each with the link's
+        measured round trip (`Telemetry.round_trip_s`)."""
         while True:
             self.link.send(self.telemetry.timesync_request(self.link.mav))
-            on_round_trip(self.telemetry.round_trip_s)
-            await asyncio.sleep(TIMESYNC_PERIOD_S)
+            round_trip_s = self.telemetry.round_trip_s
+            on_round_trip(round_trip_s)
+            measured = round_trip_s is not None
+            await asyncio.sleep(TIMESYNC_PERIOD_S if measured else TIMESYNC_FIRST_PERIOD_S)

@@ -119,6 +119,7 @@ from mavquad.offboard.loop import FLIGHT_COLUMNS, ControlLoop, warn
 from mavquad.offboard.options import FlightOptions
 from mavquad.offboard.outputs import Autopilot, autopilot_for, make_output
 from mavquad.offboard.preflight import (
+    ROUND_TRIP_TIMEOUT_S,
     SUPERVISOR_PERIOD_S,
     autopilot_hover_thrust,
     check_output,
@@ -129,6 +130,7 @@ from mavquad.offboard.preflight import (
     require_bits,
     wait_heartbeat,
     wait_ready,
+    wait_round_trip,
 )
 from mavquad.offboard.rate_check import TickCost
 from mavquad.offboard.recorder import CsvRecorder
@@ -412,6 +414,8 @@ class Flight:
             await self._before_take_off(
                 require_bits(self.client, ap, *ap.required_bits, options.set_guid_options)
             )
+        if not options.lockstep and options.telemetry_delay_ms is None:
+            await self._measure_round_trip()
         self._tell_resets()  # those on the ground so far: the plan's origin is taken after them
         first = self.telemetry.sample
         self.home = first.state[:3].copy()
@@ -448,8 +452,20 @@ class Flight:
             self.recorder,
         )
         self.loop.airborne = self.airborne
+        self._compensate(self.telemetry.round_trip_s)  # from the first tick, not a second on
         freeze_heap()
         self._start_loop()
+
+    async def _measure_round_trip(self) -> None:
+        """Before anything flies: the link's round trip, which the loop compensates from its
+        first tick (`preflight.wait_round_trip`); without one, say that it goes uncompensated."""
+        if self.telemetry.round_trip_s is None:
+            warn("waiting for the link's round trip (a TIMESYNC answer) before flying")
+        if not await self._before_take_off(wait_round_trip(self.telemetry, self.progress)):
+            warn(
+                f"no TIMESYNC answer within {ROUND_TRIP_TIMEOUT_S:g} s: the link's delay is "
+                "not compensated (--telemetry-delay-ms sets one)"
+            )
 
     def _start_loop(self) -> None:
         """Run the control loop as a task (again after `ControlLoop.resume`)."""

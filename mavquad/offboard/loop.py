@@ -149,6 +149,7 @@ class ControlLoop:
         self.stats = LoopStats()
         self.sent = 0  # setpoints sent, before and after `start`
         self.delay_s = 0.0  # round-trip delay to compensate (real time), set by the supervisor
+        self.start_delay_s: float | None = None  # delay_s when the plan started (`start`)
         self._t0 = time.monotonic()  # real time: when tick 0 was due (phase-locked)
         self._drift_s = 0.0  # real time: the vehicle's sample period less ours (locked to it)
         self._locked_seq = 0  # the last sample the lock was corrected by
@@ -195,6 +196,7 @@ class ControlLoop:
         self.plan.start_tick = self._first_tick = self._next_tick()
         self.tick.guard = self.guard
         self.stats.started_s = time.monotonic()
+        self.start_delay_s = self.delay_s
 
     def learn_hover_thrust(self, window_s: tuple[float, float]) -> None:
         """Learn the hover thrust over window_s of the plan's time (a hover in it), and send

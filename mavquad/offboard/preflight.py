@@ -28,6 +28,7 @@ from mavquad.offboard.status import Progress
 SUPERVISOR_PERIOD_S = 0.05  # how often the supervisor's waits look again
 PARAM_TIMEOUT_S = 1.0  # for the parameters asked for; those untold take their defaults
 HEARTBEAT_TELL_S = 1.0  # the heartbeat wait says what it waits for after this long
+ROUND_TRIP_TIMEOUT_S = 5.0  # for a TIMESYNC answer (requested 5 a second until one comes)
 READY_TIMEOUT_S = 120.0  # for position and pre-arm readiness (ArduPilot SITL: ~42 s, PX4 ~35 s)
 # before arming the estimate must have been at rest (AT_REST_SPEED_MPS) this long, and its
 # latest reset this long ago: after its GPS reset (tens to hundreds of metres) PX4 SIH's EKF2
@@ -166,6 +167,20 @@ async def find_start_state(
             hand_back=False,
         )
     warn(f"taking it over in the air from {mode}: no take-off, the plan starts here")
+    return True
+
+
+async def wait_round_trip(telemetry: Telemetry, progress: Progress) -> bool:
+    """Wait up to ROUND_TRIP_TIMEOUT_S for the link's round trip (a TIMESYNC answer), the
+    delay the loop compensates from its first tick: a take-off on a 40 ms round trip left
+    uncompensated oscillates to the guard's tilt limit.  False if none came."""
+    started = time.monotonic()
+    while telemetry.round_trip_s is None:
+        waited_s = time.monotonic() - started
+        if waited_s > ROUND_TRIP_TIMEOUT_S:
+            return False
+        progress("the link's round trip (a TIMESYNC answer)", waited_s, ROUND_TRIP_TIMEOUT_S)
+        await asyncio.sleep(SUPERVISOR_PERIOD_S)
     return True
 
 

@@ -146,6 +146,7 @@ def _delay_summary(flight) -> dict:
         "round_trip_ms": None if round_trip_s is None else round_trip_s * 1e3,
         "one_way_ms": None if round_trip_s is None else round_trip_s * 1e3 / 2,
         "compensated_ms": loop.delay_s * 1e3,
+        "compensated_at_start_ms": None if loop.start_delay_s is None else loop.start_delay_s * 1e3,
         "compensated_ticks": loop.delay_ticks,
         "samples_dropped": loop.estimator.dropped,  # older than one already fused
     }
