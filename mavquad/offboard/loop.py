@@ -4,9 +4,10 @@ MAVLink samples and sends its command.
 The tick is the in-process runner's (`mavquad.sim.runner.fly`); what differs is where samples and
 time come from.
 Real time: tick k is due at t0 + k / rate on time.monotonic(); t0 follows the telemetry's phase
-and rate (a second-order lock, by a fraction of a millisecond a tick) so that samples arrive
-when ticks are due, also from a vehicle that streams a little slower or faster than asked
-(PX4: 49 Hz for 50): the loop then ticks at the vehicle's rate, its plan and model in ticks.
+(by a fraction of a millisecond a tick) and its period, as measured from the samples' arrivals
+and time stamps, so that samples arrive when ticks are due, also from a vehicle that streams
+a little slower or faster than asked (PX4: 49 Hz for 50): the loop then ticks at the
+vehicle's rate, its plan and model in ticks.
 A tick runs the moment its sample arrives (so a setpoint answers a sample one solve old, not up
 to a period), or a little after it was due if none came; before it runs, the event loop reads
 what else already waits on the link (`Telemetry.drain`, for up to a period of CPU time), so
@@ -58,6 +59,7 @@ import math
 import signal
 import sys
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -95,12 +97,21 @@ OPEN_EARLY = 0.5  # real time: a tick takes samples from this share of a period 
 WAIT_LATE = 0.3  # and waits for one until this share after; then it runs on the last
 MAX_JUMPS, JUMP_WINDOW_S = 5, 10.0  # estimator steps followed before the guard trips
 PHASE_GAIN = 0.05  # share of the phase error corrected per tick (a ~20-tick time constant)
-# and of it added to the loop's period per tick: a lock of the phase alone lags a vehicle whose
-# samples come at another rate than ours by that rate's difference over PHASE_GAIN (PX4 1.15
-# streams at 48.6-49.3 Hz when asked for 50: 6 ms and more, past the tick's window, so that a
-# third of its ticks ran on the sample before); damping ratio 0.7
-RATE_GAIN = PHASE_GAIN**2 / 2
+# The loop's period is the vehicle's sample period on our clock, measured: a lock of the phase
+# alone lags a vehicle whose samples come at another rate than ours by that rate's difference
+# over PHASE_GAIN (PX4 1.15 streams at 48.6-49.3 Hz when asked for 50: 6 ms and more, past the
+# tick's window, so that a third of its ticks ran on the sample before). Learned from the
+# wrapped phase error instead (a second-order lock), it slipped toward its 5 % limit under
+# 20 % loss: mavquad-sitl sends its position half a period after its attitude, so a lost
+# partner makes a sample arrive half a period off, where the wrapped error flips sign
+# (tests/test_phase_lock.py); ticks 9.5 ms apart flew the helix 5 % fast, 13 mm off, not 0.5.
+PERIOD_SPAN = 200  # samples whose arrivals measure the vehicle's period (2 s at 100 Hz): one
+# held up by d (a host's stall, a queue) moves the measure by d over the span's periods
+PERIOD_MIN_SPAN = 20  # periods a measure needs
+PERIOD_GAIN = 0.05  # share of each new measure taken into the loop's period
 MAX_RATE_OFFSET = 0.05  # of a period: the most the loop's period follows the vehicle's
+MAX_GAP_PERIODS = 10  # samples further apart (a pause, a restart) start a new measure
+HALFWAY = 0.25  # a gap this close to halfway between two period counts is not told apart
 
 
 def warn(text: str) -> None:
@@ -153,6 +164,11 @@ class ControlLoop:
         self._t0 = time.monotonic()  # real time: when tick 0 was due (phase-locked)
         self._drift_s = 0.0  # real time: the vehicle's sample period less ours (locked to it)
         self._locked_seq = 0  # the last sample the lock was corrected by
+        self._locked: Sample | None = None  # that sample (its arrival and time stamp)
+        self._periods = 0  # the vehicle's periods counted between the samples locked to
+        self._halfway_carry = 0.0  # what the gaps halfway between two counts were rounded by
+        # (arrival_s, _periods) of the latest PERIOD_SPAN of them, since a pause
+        self._arrivals: deque[tuple[float, int]] = deque(maxlen=PERIOD_SPAN)
         self._boot0_ms = telemetry.sample.time_boot_ms  # lockstep: the vehicle's time at tick 0
         self.tick = build_tick(
             vehicle,
@@ -371,19 +387,51 @@ class ControlLoop:
         return self.period_s + self._drift_s
 
     def _follow_samples(self, due: float, now: float) -> None:
-        """Move the loop's phase, and its period, toward the samples' (a second-order lock):
-        each new sample corrects by its arrival's distance from the tick's due time (modulo
-        one period); the period learned stays while telemetry is stale."""
+        """Move the loop's phase toward the samples' and its period to theirs: each new sample
+        corrects the phase by its arrival's distance from the tick's due time (modulo one
+        period), and the period toward the time since the span's first sample over the
+        vehicle's periods between them (each gap counted by the time stamps); the period
+        learned stays while telemetry is stale."""
         self._t0 += self._drift_s
         sample = self.telemetry.sample
         if self.telemetry.stale(now) or sample.seq == self._locked_seq:
             return
-        self._locked_seq = sample.seq
-        period = self.period_s
+        self._locked_seq, period = sample.seq, self.period_s
+        self._measure_period(sample)
         error_s = (sample.arrival_s - due + period / 2) % period - period / 2
-        limit = MAX_RATE_OFFSET * period
-        self._drift_s = min(limit, max(-limit, self._drift_s + RATE_GAIN * error_s))
         self._t0 += PHASE_GAIN * error_s
+
+    def _measure_period(self, sample: Sample) -> None:
+        """Take sample into the period's measure (`_follow_samples`)."""
+        period = self.period_s
+        if self._locked is not None:
+            periods = self._periods_between(self._locked, sample)
+            if -MAX_GAP_PERIODS <= periods <= 0:  # out of order: the later one stays
+                return
+            if periods > MAX_GAP_PERIODS or periods < 0:  # a pause, a restart: measure anew
+                self._arrivals.clear()
+            self._periods += max(0, periods)
+        self._locked = sample
+        self._arrivals.append((sample.arrival_s, self._periods))
+        first_s, first_periods = self._arrivals[0]
+        span = self._periods - first_periods
+        if span >= PERIOD_MIN_SPAN:
+            measured_s = (sample.arrival_s - first_s) / span - period
+            limit = MAX_RATE_OFFSET * period
+            drift_s = self._drift_s + PERIOD_GAIN * (measured_s - self._drift_s)
+            self._drift_s = min(limit, max(-limit, drift_s))
+
+    def _periods_between(self, earlier: Sample, later: Sample) -> int:
+        """The vehicle's sample periods from earlier to later, by their time stamps.  A gap
+        halfway between two counts (mavquad-sitl's two streams 5 ms apart: a sample stamped by
+        either) is rounded up and down in turn, or every such gap would count half a period
+        too many (round half to even: 1.5 and 2.5 both 2) and the loop tick 2-4 % fast."""
+        exact = (later.time_boot_ms - earlier.time_boot_ms) / (self.period_s * 1e3)
+        if abs(exact % 1.0 - 0.5) >= HALFWAY:
+            return round(exact)
+        periods = round(exact + self._halfway_carry)
+        self._halfway_carry += exact - periods
+        return periods
 
     async def _run_lockstep(self) -> None:
         period_ms = self.period_s * 1e3
