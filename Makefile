@@ -45,7 +45,7 @@ experiments: $(BIN)/.installed-run
 # autopilot` on it: about 2 min of flights an autopilot, in each lane, which would take make
 # test past 15 min).
 AUTOPILOT_LANES := ardupilot px4,px4_profile
-ALONE_MODULES := sitl_hardening flood rotorpy campaign
+ALONE_MODULES := sitl_hardening flood rotorpy campaign phase_lock
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .

@@ -28,6 +28,8 @@ from mavquad.mavlink.telemetry import Telemetry
 from mavquad.offboard.loop import ControlLoop
 from mavquad.planning.trajectories import SmoothMove
 
+# timing: beside the two-worker suite the vehicle thread's late sends moved the measure by 1 %
+pytestmark = pytest.mark.alone
 AUTOPILOT = mavlink2.MAVLink(None, 1, 1)
 PLAN = SmoothMove([0, 0, 0], [0, 0, -1], 2.0)  # never started: the loop only idles
 RUN_S = 4.0

@@ -32,6 +32,7 @@ from sitl.server import SitlServer
 ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 ARM, SET_MODE = mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, mavlink2.MAV_CMD_DO_SET_MODE
 ACCEPTED, DENIED = mavlink2.MAV_RESULT_ACCEPTED, mavlink2.MAV_RESULT_DENIED
+TEMPORARILY_REJECTED = mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
 CRITICAL = mavlink2.MAV_STATE_CRITICAL
 GENERIC_EXTERNAL, GENERIC_HOLD = 1, 2
 PX4_OFFBOARD, PX4_LOITER = 6 << 16, 4 << 16 | 3 << 24
@@ -487,7 +488,12 @@ def test_px4_needs_a_new_offboard_switch_after_a_failsafe(tmp_path):
         assert "Rejected setpoints: quaternion=1" in statustexts(client.history[since:])
         messages = client.collect(1.5, every=level)  # streaming again is not enough on px4
         assert {m.custom_mode for m in messages if m.get_type() == "HEARTBEAT"} == {PX4_LOITER}
-        assert client.command(SET_MODE, 1, 6).result == ACCEPTED
+        # the switch, once the stream is a second old on the SITL's clock (which a loaded host
+        # can hold back: a two-worker suite run was refused at 1.5 s of wall time once)
+        deadline = time.monotonic() + 5.0
+        while (result := client.command(SET_MODE, 1, 6).result) != ACCEPTED:
+            assert result == TEMPORARILY_REJECTED and time.monotonic() < deadline
+            client.collect(0.2, every=level)
         client.wait("HEARTBEAT", lambda m: m.custom_mode == PX4_OFFBOARD, every=level)
     finally:
         client.close()
