@@ -1,7 +1,7 @@
 """Hostile and broken links, measured: the SITL and the controller as real processes on loopback.
 
-    python tools/chaos.py --json      # about three minutes; prints one JSON object
-    python tools/chaos.py             # the same, as a table
+    python tools/chaos.py --json > run.json    # about three minutes; prints one JSON object
+    python tools/chaos.py --markdown --from-json run.json   # the README's table
 
 Scenarios, each a real-time helix flight (`mavquad fly --trajectory helix`, generic profile):
 - clean: the baseline RMSE;
@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import table_output
 from pymavlink import mavutil
 
 from mavquad.analysis.flightlog import read_csv
@@ -227,48 +228,68 @@ def run(rate: int, flood_seconds: float) -> dict:
 
 
 def table(results: dict) -> str:
-    flood = results["flood"]
-    sent = flood.get("flood", {}) if isinstance(flood.get("flood"), dict) else {}
-    rejected = flood.get("sitl_stats", {})
-    lines = ["| scenario | helix RMSE, mm | x clean | notes |", "|---|---|---|---|"]
-    for name in ("clean", "flood", "loss_delay", "blackout"):
-        r = results[name]
-        rmse = r.get("rmse_m")
-        ratio = r.get("rmse_vs_clean")
-        note = ""
-        if name == "flood":
-            note = f"{sent.get('sent', '?')} datagrams at {sent.get('rate_achieved', '?')}/s"
-        if name == "blackout":
-            note = f"RMSE leaves out {r['rmse_left_out_s']:.2f} s without telemetry"
-            if r.get("failsafe_reaction_s"):
-                note += (
-                    f"; failsafe after {r['failsafe_reaction_s']:.2f} s; took back over: "
-                    f"{r['controller_took_back_over']}"
-                )
-        lines.append(
-            f"| {name} | {rmse * 1e3:.2f} | {'' if ratio is None else f'{ratio:.2f}'} | {note} |"
-            if rmse
-            else f"| {name} | n/a | | {note} |"
+    """The README's table of a run, and what the flood sent and the SITL refused."""
+    clean, flood, impaired = results["clean"], results["flood"], results["loss_delay"]
+    blackout, kill9 = results["blackout"], results["kill9"]
+    sent = flood.get("flood") if isinstance(flood.get("flood"), dict) else {}
+    stats = flood.get("sitl_stats") or {}
+
+    def mm(r: dict) -> str:
+        return "n/a" if r.get("rmse_m") is None else f"{r['rmse_m'] * 1e3:.2f} mm"
+
+    def ratio(r: dict) -> str:
+        return "" if r.get("rmse_vs_clean") is None else f"{r['rmse_vs_clean']:.2f}"
+
+    reaction, back = blackout.get("failsafe_reaction_s"), blackout.get("taken_back_after_hold_s")
+    lines = [
+        "| scenario | helix RMSE (the helix alone) | vs clean | what else |",
+        "|---|---|---|---|",
+        f"| clean | {mm(clean)} | 1 | |",
+        f"| flood: {sent.get('sent', '?')} junk datagrams at {sent.get('rate_achieved', 0):.0f}/s"
+        f" for {sent.get('seconds', 0):.0f} s at the SITL | {mm(flood)} | {ratio(flood)} | "
+        f"daemons that did not exit 0: {results['failures']}; refused by kind, below |",
+        f"| 20 % loss and 20 ms each way (relay), delay compensated | {mm(impaired)} | "
+        f"{ratio(impaired)} | target ≤ 2× |",
+        f"| 2 s blackout (relay) | {mm(blackout)} (the pattern ticks with telemetry; "
+        f"{blackout['rmse_left_out_s']:.2f} s blind left out) | {ratio(blackout)} | SITL in HOLD "
+        + ("never" if reaction is None else f"{reaction:.2f} s after the link went")
+        + "; flown by the controller again "
+        + ("never" if back is None else f"{back:.2f} s after the HOLD")
+        + " |",
+        f"| `kill -9` of the controller in flight | | | tlog lost the last "
+        f"{kill9['tlog_seconds_lost']:.2f} s, CSV rows whole: {kill9['csv_rows_whole']}; SITL "
+        f"held, landed, disarmed: {kill9['sitl_held_then_landed'] and kill9['disarmed_after']} |",
+        "",
+        "The flood, by kind: "
+        + ", ".join(f"{kind} {count}" for kind, count in sent.get("by_kind", {}).items())
+        + ". What the SITL refused (its `--stats-file`): "
+        + "; ".join(
+            f"{what} {json.dumps(counts)}" for what, counts in stats.get("rejected", {}).items()
         )
-    k = results["kill9"]
-    lines.append(
-        f"| kill9 | | | tlog lost {k['tlog_seconds_lost']:.2f} s, CSV rows whole: "
-        f"{k['csv_rows_whole']}, SITL held then landed: {k['sitl_held_then_landed']} |"
-    )
-    lines.append(f"\ndaemons that did not exit 0: {results['failures']}")
-    lines.append(f"flood sent by kind: {json.dumps(sent.get('by_kind', {}))}")
-    lines.append(f"SITL rejected: {json.dumps(rejected.get('rejected', {}))}")
+        + "; and at its offboard link: "
+        + json.dumps(
+            {
+                k: v
+                for k, v in stats.get("links", {}).get("offboard", {}).items()
+                if k.startswith("rx_") and v and k not in ("rx_bytes", "rx_packets")
+            }
+        )
+        + ".",
+    ]
     return "\n".join(lines)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--json", action="store_true")
+    table_output.add_flags(parser)
     parser.add_argument("--flood-rate", type=int, default=11_000, help="datagrams per second")
     parser.add_argument("--flood-seconds", type=float, default=30.0)
     args = parser.parse_args()
-    results = run(args.flood_rate, args.flood_seconds)
-    print(json.dumps(results, indent=2, default=str) if args.json else table(results))
+    if args.from_json:
+        results = json.loads(Path(args.from_json).read_text())
+    else:  # what JSON cannot hold (a path) as text
+        results = json.loads(json.dumps(run(args.flood_rate, args.flood_seconds), default=str))
+    table_output.emit(args, lambda: results, table)
     return 0 if results["failures"] == 0 else 1
 
 
