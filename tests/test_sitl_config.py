@@ -69,6 +69,8 @@ def test_table_flags_write_into_the_tables():
         ({"failsafe_timeout_s": math.nan}, "must be a finite number"),
         ({"physics_rate_hz": 100.0}, "physics_rate_hz must be >="),
         ({"seed": -1}, "seed must be a non-negative integer"),
+        ({"timesync_from_s": math.nan}, r"timesync_from_s must be >= 0 \(inf: never\)"),
+        ({"timesync_from_s": -1.0}, "timesync_from_s must be >= 0"),
     ],
 )
 def test_bad_configuration_is_one_clear_error(values, message):
