@@ -109,9 +109,10 @@ def locked_period_s(period_s: float, loss: float, seed: int) -> float:
 @pytest.mark.parametrize(("period_s", "seed"), [(0.0097, 1), (0.0100, 2), (0.0103, 3)])
 def test_the_loop_ticks_at_the_samples_period_through_loss_and_stalls(period_s, seed):
     """20 % of each message lost, a 60 ms stall every 50 ticks: measured within 0.06 % of the
-    vehicle's period, three runs at once beside a PX4 SITL's flights, but 1.0 % off in two
-    fresh-clone CI runs (10.3 ms, alone: a sample held up by a stall at the start of the
-    measure's span moves it by its lateness over the span's 200 periods).  Off by 1.8-2.3 %
+    vehicle's period, three runs at once beside a PX4 SITL's flights, but 1.0 % off twice at
+    10.3 ms (beside the two-worker suite, and alone in a fresh-clone CI run: a sample held up
+    by a stall at the start of the measure's span moves it by its lateness over the span's
+    200 periods).  Off by 1.8-2.3 %
     with the second-order lock, 3 % locked to the phase alone, 1.6-5.3 % with each gap's
     periods rounded half to even: each fails at least one of the three here."""
     assert locked_period_s(period_s, 0.2, seed) == pytest.approx(period_s, rel=0.015)
