@@ -32,7 +32,8 @@ from mavquad.planning.trajectories import SmoothMove
 pytestmark = pytest.mark.alone
 AUTOPILOT = mavlink2.MAVLink(None, 1, 1)
 PLAN = SmoothMove([0, 0, 0], [0, 0, -1], 2.0)  # never started: the loop only idles
-RUN_S = 4.0
+RUN_S = 6.0
+WATCH_S = 3.0  # the last of it: the measure's span (200 samples, 2 s) full and settled by then
 
 
 class IdleOutput:
@@ -75,9 +76,9 @@ def stream(port: int, period_s: float, loss: float, seed: int, stop: threading.E
     sock.close()
 
 
-def locked_period_s(period_s: float, loss: float, seed: int) -> float:
-    """The loop's period after RUN_S of a vehicle streaming every period_s (wall) with loss,
-    the event loop stalled 60 ms every 50 ticks."""
+def locked_period_s(period_s: float, loss: float, seed: int) -> list[float]:
+    """The loop's period every 10 ms in the last WATCH_S of RUN_S of a vehicle streaming
+    every period_s (wall) with loss, the event loop stalled 60 ms every 50 ticks."""
 
     async def scenario():
         link = await MavLink.open("udpin:127.0.0.1:0", 1, mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER)
@@ -94,10 +95,14 @@ def locked_period_s(period_s: float, loss: float, seed: int) -> float:
                 telemetry, IdleOutput(50, 0.06), load_vehicle("default"), config, PLAN
             )
             task = asyncio.create_task(loop.run())
-            await asyncio.sleep(RUN_S)
+            await asyncio.sleep(RUN_S - WATCH_S)
+            periods_s = []
+            for _ in range(round(WATCH_S / 0.01)):
+                periods_s.append(loop.tick_period_s)
+                await asyncio.sleep(0.01)
             loop.stop()
             await task
-            return loop.tick_period_s
+            return periods_s
         finally:
             stop.set()
             vehicle.join(2.0)
@@ -108,11 +113,12 @@ def locked_period_s(period_s: float, loss: float, seed: int) -> float:
 
 @pytest.mark.parametrize(("period_s", "seed"), [(0.0097, 1), (0.0100, 2), (0.0103, 3)])
 def test_the_loop_ticks_at_the_samples_period_through_loss_and_stalls(period_s, seed):
-    """20 % of each message lost, a 60 ms stall every 50 ticks: measured within 0.06 % of the
-    vehicle's period, three runs at once beside a PX4 SITL's flights, but 1.0 % off twice at
-    10.3 ms (beside the two-worker suite, and alone in a fresh-clone CI run: a sample held up
-    by a stall at the start of the measure's span moves it by its lateness over the span's
-    200 periods).  Off by 1.8-2.3 %
-    with the second-order lock, 3 % locked to the phase alone, 1.6-5.3 % with each gap's
-    periods rounded half to even: each fails at least one of the three here."""
-    assert locked_period_s(period_s, 0.2, seed) == pytest.approx(period_s, rel=0.015)
+    """20 % of each message lost, a 60 ms stall every 50 ticks: the loop's period within 0.21 %
+    of the vehicle's at every tick of the last 3 s, nine runs by hand (seeds 1-23).  Measured
+    from the span's very ends instead of its least late samples, a stalled sample at the
+    span's start moved it by 2.0 % in one of those nine (0.14-0.46 % in the others; 1.0 %
+    twice in CI, at the run's end); off by 1.8-2.3 % with the second-order lock, 3 % locked to
+    the phase alone, 1.6-5.3 % with each gap's periods rounded half to even."""
+    periods_s = locked_period_s(period_s, 0.2, seed)
+    worst = max(periods_s, key=lambda p: abs(p - period_s))
+    assert worst == pytest.approx(period_s, rel=0.006)

@@ -62,6 +62,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from itertools import islice
 
 import numpy as np
 
@@ -105,8 +106,11 @@ PHASE_GAIN = 0.05  # share of the phase error corrected per tick (a ~20-tick tim
 # 20 % loss: mavquad-sitl sends its position half a period after its attitude, so a lost
 # partner makes a sample arrive half a period off, where the wrapped error flips sign
 # (tests/test_phase_lock.py); ticks 9.5 ms apart flew the helix 5 % fast, 13 mm off, not 0.5.
-PERIOD_SPAN = 200  # samples whose arrivals measure the vehicle's period (2 s at 100 Hz): one
-# held up by d (a host's stall, a queue) moves the measure by d over the span's periods
+PERIOD_SPAN = 200  # samples whose arrivals measure the vehicle's period (2 s at 100 Hz)
+# The measure runs from the least late of the span's first PERIOD_ENVELOPE samples to the least
+# late of its last ones: from its very ends, one held up by d (a host's stall, a queue) moved
+# it by d over the span's periods (1.0 % off after a 60 ms stall, tests/test_phase_lock.py)
+PERIOD_ENVELOPE = 20
 PERIOD_MIN_SPAN = 20  # periods a measure needs
 PERIOD_GAIN = 0.05  # share of each new measure taken into the loop's period
 MAX_RATE_OFFSET = 0.05  # of a period: the most the loop's period follows the vehicle's
@@ -389,9 +393,9 @@ class ControlLoop:
     def _follow_samples(self, due: float, now: float) -> None:
         """Move the loop's phase toward the samples' and its period to theirs: each new sample
         corrects the phase by its arrival's distance from the tick's due time (modulo one
-        period), and the period toward the time since the span's first sample over the
-        vehicle's periods between them (each gap counted by the time stamps); the period
-        learned stays while telemetry is stale."""
+        period), and the period toward the time across the span (its least late samples at
+        either end) over the vehicle's periods between them (each gap counted by the time
+        stamps); the period learned stays while telemetry is stale."""
         self._t0 += self._drift_s
         sample = self.telemetry.sample
         if self.telemetry.stale(now) or sample.seq == self._locked_seq:
@@ -405,28 +409,43 @@ class ControlLoop:
         """Take sample into the period's measure (`_follow_samples`)."""
         period = self.period_s
         if self._locked is not None:
-            periods = self._periods_between(self._locked, sample)
-            if -MAX_GAP_PERIODS <= periods <= 0:  # out of order: the later one stays
+            exact = (sample.time_boot_ms - self._locked.time_boot_ms) / (period * 1e3)
+            if -MAX_GAP_PERIODS <= exact <= 0:  # out of order: the later one stays
+                return
+            periods = self._periods_between(exact)
+            if periods == 0:  # the same period's sample
                 return
             if periods > MAX_GAP_PERIODS or periods < 0:  # a pause, a restart: measure anew
                 self._arrivals.clear()
             self._periods += max(0, periods)
         self._locked = sample
         self._arrivals.append((sample.arrival_s, self._periods))
-        first_s, first_periods = self._arrivals[0]
-        span = self._periods - first_periods
+        (first_s, first_periods), (last_s, last_periods) = self._least_late_ends()
+        span = last_periods - first_periods
         if span >= PERIOD_MIN_SPAN:
-            measured_s = (sample.arrival_s - first_s) / span - period
+            measured_s = (last_s - first_s) / span - period
             limit = MAX_RATE_OFFSET * period
             drift_s = self._drift_s + PERIOD_GAIN * (measured_s - self._drift_s)
             self._drift_s = min(limit, max(-limit, drift_s))
 
-    def _periods_between(self, earlier: Sample, later: Sample) -> int:
-        """The vehicle's sample periods from earlier to later, by their time stamps.  A gap
+    def _least_late_ends(self) -> tuple[tuple[float, int], tuple[float, int]]:
+        """The (arrival_s, periods) of the least late sample among the span's first
+        PERIOD_ENVELOPE and among its last, lateness judged against the loop's period."""
+        period = self.tick_period_s
+        arrivals = self._arrivals
+        ends = min(PERIOD_ENVELOPE, len(arrivals))
+        first = islice(arrivals, ends)
+        last = islice(reversed(arrivals), ends)
+        return (
+            min(first, key=lambda a: a[0] - period * a[1]),
+            min(last, key=lambda a: a[0] - period * a[1]),
+        )
+
+    def _periods_between(self, exact: float) -> int:
+        """A gap of `exact` of the vehicle's sample periods by the time stamps, counted.  A gap
         halfway between two counts (mavquad-sitl's two streams 5 ms apart: a sample stamped by
         either) is rounded up and down in turn, or every such gap would count half a period
         too many (round half to even: 1.5 and 2.5 both 2) and the loop tick 2-4 % fast."""
-        exact = (later.time_boot_ms - earlier.time_boot_ms) / (self.period_s * 1e3)
         if abs(exact % 1.0 - 0.5) >= HALFWAY:
             return round(exact)
         periods = round(exact + self._halfway_carry)
