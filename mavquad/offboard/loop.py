@@ -109,7 +109,7 @@ PHASE_GAIN = 0.05  # share of the phase error corrected per tick (a ~20-tick tim
 PERIOD_SPAN = 200  # samples whose arrivals measure the vehicle's period (2 s at 100 Hz)
 # The measure runs from the least late of the span's first PERIOD_ENVELOPE samples to the least
 # late of its last ones: from its very ends, one held up by d (a host's stall, a queue) moved
-# it by d over the span's periods (1.0 % off after a 60 ms stall, tests/test_phase_lock.py)
+# it by d over the span's periods (up to 2 % after a 60 ms stall, tests/test_phase_lock.py)
 PERIOD_ENVELOPE = 20
 PERIOD_MIN_SPAN = 20  # periods a measure needs
 PERIOD_GAIN = 0.05  # share of each new measure taken into the loop's period
@@ -431,15 +431,14 @@ class ControlLoop:
     def _least_late_ends(self) -> tuple[tuple[float, int], tuple[float, int]]:
         """The (arrival_s, periods) of the least late sample among the span's first
         PERIOD_ENVELOPE and among its last, lateness judged against the loop's period."""
-        period = self.tick_period_s
-        arrivals = self._arrivals
+        period, arrivals = self.tick_period_s, self._arrivals
         ends = min(PERIOD_ENVELOPE, len(arrivals))
-        first = islice(arrivals, ends)
-        last = islice(reversed(arrivals), ends)
-        return (
-            min(first, key=lambda a: a[0] - period * a[1]),
-            min(last, key=lambda a: a[0] - period * a[1]),
-        )
+
+        def lateness(arrival: tuple[float, int]) -> float:
+            return arrival[0] - period * arrival[1]
+
+        first = min(islice(arrivals, ends), key=lateness)
+        return first, min(islice(reversed(arrivals), ends), key=lateness)
 
     def _periods_between(self, exact: float) -> int:
         """A gap of `exact` of the vehicle's sample periods by the time stamps, counted.  A gap
