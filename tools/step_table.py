@@ -4,6 +4,7 @@ paper and the time-optimal bound; prints the table.  The MPC is the one that pla
 
     python tools/step_table.py --markdown     # the README's table
     python tools/step_table.py --json
+    python tools/step_table.py --markdown --controller-config FILE   # other weights, grid...
 
 Each step is the paper's raw kind: the set-point jumps, no shaping, no feed-forward, so the
 controller alone plans the move within the 45° tilt and the rotor limits. Steps: the paper's
@@ -19,7 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 import numpy as np
 
@@ -30,7 +31,12 @@ from mavquad.analysis.experiments import (
     Run,
     fly_run,
 )
-from mavquad.control.config import PLANNED_MOVE, ControllerConfig
+from mavquad.control.config import (
+    PLANNED_MOVE,
+    ControllerConfig,
+    ControllerConfigError,
+    load_controller_config,
+)
 from mavquad.core.frames import paper_to_ned
 from mavquad.core.vehicle import load_vehicle
 from mavquad.planning.bound import time_optimal_move
@@ -102,6 +108,7 @@ def table(config: ControllerConfig) -> dict:
             "solver": config.solver,
             "grid": config.grid.steps_ticks,
             "tilt_max_deg": config.tilt_max_deg,
+            "weights": asdict(config.weights),
         },
         "rows": rows,
     }
@@ -149,8 +156,19 @@ def main() -> None:
     form = parser.add_mutually_exclusive_group(required=True)
     form.add_argument("--json", action="store_true", help="print JSON")
     form.add_argument("--markdown", action="store_true", help="print the Markdown table")
+    parser.add_argument(
+        "--controller-config",
+        metavar="FILE",
+        help="controller settings over the planned MPC's (examples/controller.toml's keys)",
+    )
     args = parser.parse_args()
-    result = table(ControllerConfig(**PLANNED_MOVE))
+    config = ControllerConfig(**PLANNED_MOVE)
+    if args.controller_config:
+        try:
+            config = load_controller_config(args.controller_config, config)
+        except ControllerConfigError as exc:
+            parser.exit(2, f"step_table: {exc}\n")
+    result = table(config)
     print(json.dumps(result, indent=2) if args.json else markdown(result))
 
 
