@@ -100,8 +100,13 @@ def table(config: ControllerConfig) -> dict:
                 "fallback_ticks": metrics["fallback_ticks"],
             }
         if crosswind is not None:
-            bound = time_optimal_move(vehicle, float(np.linalg.norm(end - start)), tilt, crosswind)
-            row["bound"] = {"rise_s": bound.rise_s, "arrival_s": bound.arrival_s}
+            distance_m = float(np.linalg.norm(end - start))
+            try:
+                bound = time_optimal_move(vehicle, distance_m, tilt, crosswind)
+            except ValueError:  # a tilt limit below what holding the line takes: no move
+                row["bound"] = None
+            else:
+                row["bound"] = {"rise_s": bound.rise_s, "arrival_s": bound.arrival_s}
         rows.append(row)
     return {
         "config": {
@@ -138,6 +143,8 @@ def markdown(result: dict) -> str:
             paper_text = f"{paper[0]:.2f} s / {paper[1]:.2f} s / {paper[2]:.1f} %" if paper else ""
             bound = row.get("bound")
             bound_text = f"{bound['rise_s']:.2f} s / {bound['arrival_s']:.2f} s" if bound else ""
+            if "bound" in row and bound is None:
+                bound_text = "none: holding the line takes more tilt than the limit"
             ratio = ""
             if bound and figures["settle_s"] is not None:
                 ratio = f"{figures['settle_s'] / bound['arrival_s']:.2f}"
