@@ -3,7 +3,7 @@ paper and the time-optimal bound; prints the table.  The MPC is the one that pla
 (`mavquad.control.config.PLANNED_MOVE`: DAQP, 2 + 18 x 0.1 s).
 
     python tools/step_table.py --markdown     # the README's table
-    python tools/step_table.py --json
+    python tools/step_table.py --json        # --markdown --from-json FILE: its table again
     python tools/step_table.py --markdown --controller-config FILE   # other weights, grid...
 
 Each step is the paper's raw kind: the set-point jumps, no shaping, no feed-forward, so the
@@ -18,11 +18,11 @@ its arrival at rest on the target, to compare with the settle time.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from dataclasses import asdict, replace
 
 import numpy as np
+import table_output
 
 from mavquad.analysis.experiments import (
     RAW_STEP_AT_S,
@@ -160,9 +160,7 @@ def markdown(result: dict) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    form = parser.add_mutually_exclusive_group(required=True)
-    form.add_argument("--json", action="store_true", help="print JSON")
-    form.add_argument("--markdown", action="store_true", help="print the Markdown table")
+    table_output.add_flags(parser)
     parser.add_argument(
         "--controller-config",
         metavar="FILE",
@@ -175,8 +173,7 @@ def main() -> None:
             config = load_controller_config(args.controller_config, config)
         except ControllerConfigError as exc:
             parser.exit(2, f"step_table: {exc}\n")
-    result = table(config)
-    print(json.dumps(result, indent=2) if args.json else markdown(result))
+    table_output.emit(args, lambda: table(config), markdown)
 
 
 if __name__ == "__main__":
