@@ -285,11 +285,11 @@ def main() -> int:
     parser.add_argument("--flood-rate", type=int, default=11_000, help="datagrams per second")
     parser.add_argument("--flood-seconds", type=float, default=30.0)
     args = parser.parse_args()
-    if args.from_json:
-        results = json.loads(Path(args.from_json).read_text())
-    else:  # what JSON cannot hold (a path) as text
-        results = json.loads(json.dumps(run(args.flood_rate, args.flood_seconds), default=str))
-    table_output.emit(args, lambda: results, table)
+
+    def fly() -> dict:  # what JSON cannot hold (a path) as text
+        return json.loads(json.dumps(run(args.flood_rate, args.flood_seconds), default=str))
+
+    results = table_output.emit(args, fly, table)
     return 0 if results["failures"] == 0 else 1
 
 

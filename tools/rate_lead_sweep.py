@@ -202,7 +202,8 @@ def main() -> int:
         delays = [_delay(text) for text in args.delays.split(",")]
         return run(args.autopilot, args.vehicle, delays, args.reps, args.duration, out)
 
-    return table_output.emit(args, fly, markdown)
+    table_output.emit(args, fly, markdown)
+    return 0
 
 
 if __name__ == "__main__":

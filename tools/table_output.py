@@ -15,11 +15,13 @@ def add_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--from-json", help="print the table of a --json run, fly nothing")
 
 
-def emit(args: argparse.Namespace, fly: Callable[[], dict], markdown: Callable[[dict], str]) -> int:
-    """Print what args ask for, of fly()'s result or of the saved run; the exit status."""
+def emit(
+    args: argparse.Namespace, fly: Callable[[], dict], markdown: Callable[[dict], str]
+) -> dict:
+    """Print what args ask for, of fly()'s result or of the saved run; that result."""
     result = json.loads(Path(args.from_json).read_text()) if args.from_json else fly()
     if args.json or not args.markdown:
         print(json.dumps(result, indent=2))
     if args.markdown:
         print(markdown(result))
-    return 0
+    return result

@@ -261,7 +261,8 @@ def main() -> int:
         out.mkdir(parents=True, exist_ok=True)
         return run(args.autopilots.split(","), out)
 
-    return table_output.emit(args, fly, markdown)
+    table_output.emit(args, fly, markdown)
+    return 0
 
 
 if __name__ == "__main__":
